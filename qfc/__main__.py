@@ -1,0 +1,5 @@
+import sys
+
+from qfc.cli import main
+
+sys.exit(main())

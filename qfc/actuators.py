@@ -1,0 +1,33 @@
+"""The companion's model of its rotors: what thrust the commanded thrust turns into.
+
+The observers' model terms need the thrust the rotors deliver, not the command. With the rotors modelled
+as first-order lags T' = omega_r (T_cmd - T) (Quanser's Qball-X4 actuator model, omega_r = 15 rad/s),
+the estimate is propagated exactly over a zero-order-held step: T <- T + (1 - exp(-omega_r dt)) (T_cmd - T).
+Without this model the disturbance estimate absorbs the lag and its compensation in (11) closes a loop
+that the lag destabilizes. ``rotor_bandwidth = 0`` means ideal rotors (T = T_cmd).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from qfc.config import Section
+
+
+class RotorModel:
+    def __init__(self, n_vehicles: int, bandwidth: float):
+        self.bandwidth = bandwidth
+        self.thrust = np.zeros((n_vehicles, 4))
+
+    @classmethod
+    def from_config(cls, s: Section, n: int) -> RotorModel:
+        s.check_known({"rotor_bandwidth"})
+        return cls(n, s.number("rotor_bandwidth", 15.0, lo=0.0))
+
+    def step(self, command: np.ndarray, dt: float) -> np.ndarray:
+        """Advance the estimate over one step with ``command`` (N, 4) held; returns the new estimate."""
+        if self.bandwidth <= 0:
+            self.thrust = command.copy()
+        else:
+            self.thrust = self.thrust + (1.0 - np.exp(-self.bandwidth * dt)) * (command - self.thrust)
+        return self.thrust

@@ -1,0 +1,197 @@
+"""``qfc``: the command line.
+
+    qfc sitl     run the QBall2 plant (SITL) on a UDP port
+    qfc fly      run the companion loop against a plant
+    qfc demo     plant + companion as two processes, then the RMS table from the truth log
+    qfc inject   inject or clear rotor faults in a running plant
+    qfc modules  list the module names a config can choose
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from qfc.config import ConfigError
+
+DEFAULT_PORT = 14560
+
+
+def _address(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    try:
+        return (host or "127.0.0.1", int(port))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}") from None
+
+
+def _add_scenario(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", metavar="NAME|FILE",
+                   help="scenario from configs/scenarios/ (or a path): profile, trajectory, disturbances, "
+                        "faults, duration, seed")
+    p.add_argument("--duration", type=float, help="flight length in s (overrides the scenario)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="qfc",
+        description="Fault-tolerant flight-controller companion and SITL plant for the Quanser QBall2. "
+                    "Poses and thrusts travel over MAVLink 2 on UDP.",
+        epilog="Quick start: `qfc demo` flies the helix (47) in simulation and prints the RMS table.",
+    )
+    sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
+
+    p = sub.add_parser("sitl", help="run the QBall2 plant", description=(
+        "Run the simulated QBall2. It streams ATT_POS_MOCAP (NED/FRD) to the companion that talks to it, "
+        "takes HIL_ACTUATOR_CONTROLS, accepts fault injection (MAV_CMD_INJECT_FAILURE, PARAM_SET LOEi) and "
+        "writes a ground-truth CSV log. Lockstep by default: the plant waits for the answer to each pose."))
+    _add_scenario(p)
+    p.add_argument("--profile", help="plant profile in configs/sitl/ (ideal, realistic); default: the "
+                                     "scenario's, else realistic")
+    p.add_argument("--seed", type=int, help="random seed (noise, gusts); the same seed gives the same flight")
+    p.add_argument("--gusts", action=argparse.BooleanOptionalAction, default=None, help="lab-fan wind gusts")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT,
+                   help=f"UDP port to bind (default {DEFAULT_PORT}; 0 picks a free one)")
+    p.add_argument("--log", type=Path, help="truth log CSV (default runs/truth-<time>.csv)")
+    p.add_argument("--realtime", action="store_true", help="step on the wall clock instead of lockstep")
+    p.add_argument("--idle-timeout", type=float, default=30.0,
+                   help="give up after this many seconds without a companion (default 30)")
+
+    p = sub.add_parser("fly", help="run the companion loop", description=(
+        "Run the flight-controller companion: pose in -> FT-SMO -> position PID -> attitude law -> "
+        "inverse mixer -> per-rotor thrusts out. Modules are chosen by name in the companion config."))
+    _add_scenario(p)
+    p.add_argument("--config", help="companion config in configs/companion/ (default: the scenario's, "
+                                    "else default)")
+    p.add_argument("--trajectory", help="trajectory type, overriding the config (see `qfc modules`)")
+    p.add_argument("--plant", type=_address, default=("127.0.0.1", DEFAULT_PORT),
+                   help=f"plant address HOST:PORT (default 127.0.0.1:{DEFAULT_PORT})")
+    p.add_argument("--port", type=int, default=0, help="local UDP port (default: any free one)")
+    p.add_argument("--realtime", action="store_true", help="real-time mode (the plant steps on the wall clock)")
+    p.add_argument("--idle-timeout", type=float, default=5.0,
+                   help="stop after this many seconds without a pose (default 5)")
+
+    p = sub.add_parser("demo", help="fly a scenario with plant and companion as two processes", description=(
+        "Start `qfc sitl` and `qfc fly` as two processes on UDP loopback, fly the scenario (default: helix "
+        "(47), realistic profile, wind gusts, 60 s, lockstep) and print the RMS index (21) table from the "
+        "ground-truth log."))
+    _add_scenario(p)
+    p.add_argument("--realtime", action="store_true", help="fly on the wall clock instead of lockstep")
+    p.add_argument("--seed", type=int, help="random seed (overrides the scenario)")
+    p.add_argument("--out", type=Path, help="folder for the logs (default runs/demo-<time>)")
+
+    p = sub.add_parser("inject", help="inject or clear rotor faults in a running plant", description=(
+        "Talk to a running plant over MAVLink. `loe` sets a partial loss of effectiveness (PARAM_SET), "
+        "`off` fails a whole rotor (MAV_CMD_INJECT_FAILURE), `clear` removes every fault. Prints what the "
+        "plant acknowledged; exits 1 if it refused, 2 if nothing answered."))
+    p.add_argument("--plant", type=_address, default=("127.0.0.1", DEFAULT_PORT),
+                   help=f"plant address HOST:PORT (default 127.0.0.1:{DEFAULT_PORT})")
+    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for each answer (default 2)")
+    isub = p.add_subparsers(dest="fault", required=True, metavar="FAULT")
+    q = isub.add_parser("loe", help="partial loss of effectiveness of one rotor")
+    q.add_argument("--rotor", type=int, required=True, choices=(1, 2, 3, 4))
+    q.add_argument("--value", type=float, required=True, help="gamma in [0, 1] (0.2 = 20 %% loss)")
+    q.add_argument("--at", type=float, help="start at this sim time in s (default: now)")
+    q.add_argument("--until", type=float, help="end at this sim time in s (default: never)")
+    q = isub.add_parser("off", help="complete failure of one rotor")
+    q.add_argument("--rotor", type=int, required=True, choices=(1, 2, 3, 4))
+    q = isub.add_parser("clear", help="clear faults (all rotors, or --rotor N)")
+    q.add_argument("--rotor", type=int, choices=(1, 2, 3, 4))
+
+    sub.add_parser("modules", help="list the module names configs can choose")
+    return parser
+
+
+def cmd_sitl(args) -> int:
+    from qfc.scenario import load_scenario
+    from sitl.plant import plant_config
+    from sitl.server import PlantServer
+
+    overrides, profile, source = {}, args.profile or "realistic", ""
+    duration, seed = 60.0, 1
+    if args.scenario:
+        scn = load_scenario(args.scenario)
+        overrides, source = scn.plant_overrides, scn.source
+        profile = args.profile or scn.profile
+        duration, seed = scn.duration, scn.seed
+    extra: dict = {"plant": {"duration": args.duration or duration,
+                             "seed": args.seed if args.seed is not None else seed}}
+    if args.gusts is not None:
+        extra["disturbances"] = {"gusts": args.gusts}
+    from qfc.config import merge
+
+    cfg = plant_config(profile, merge(overrides, extra), source)
+    log = args.log or Path("runs") / f"truth-{time.strftime('%Y%m%d-%H%M%S')}.csv"
+    server = PlantServer(cfg, args.port, log, lockstep=not args.realtime, host=args.host,
+                         idle_timeout=args.idle_timeout)
+    return server.run()
+
+
+def build_stack(scenario: str | None, config: str | None, trajectory: str | None):
+    from qfc.loop import FlightStack, companion_config
+    from qfc.scenario import load_scenario
+    from sitl.plant import load_vehicle
+
+    overrides: dict = {}
+    name = config or "default"
+    duration = None
+    if scenario:
+        scn = load_scenario(scenario)
+        overrides = scn.companion_overrides
+        name = config or scn.companion
+        duration = scn.duration
+    if trajectory:
+        overrides = {**overrides, "trajectory": {"type": trajectory}}
+    cfg, source = companion_config(name, overrides)
+    vehicle = load_vehicle(cfg.get("vehicle", {}).get("name", "qball2"))
+    return FlightStack(cfg, source, vehicle), duration
+
+
+def cmd_fly(args) -> int:
+    from qfc.loop import Companion
+
+    stack, duration = build_stack(args.scenario, args.config, args.trajectory)
+    companion = Companion(stack, args.plant, lockstep=not args.realtime, bind=("127.0.0.1", args.port),
+                          duration=args.duration or duration, idle_timeout=args.idle_timeout)
+    return companion.run()
+
+
+def cmd_demo(args) -> int:
+    from qfc.demo import run_demo
+
+    return run_demo(args.scenario or "helix47_gusts", realtime=args.realtime, duration=args.duration,
+                    seed=args.seed, out=args.out)
+
+
+def cmd_inject(args) -> int:
+    from qfc.inject import run_inject
+
+    return run_inject(args)
+
+
+def cmd_modules(args) -> int:
+    from qfc import registry
+
+    for kind in registry.KINDS:
+        print(f"{kind:<20} {', '.join(registry.names(kind))}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    handler = {"sitl": cmd_sitl, "fly": cmd_fly, "demo": cmd_demo, "inject": cmd_inject,
+               "modules": cmd_modules}[args.verb]
+    try:
+        return handler(args)
+    except ConfigError as exc:
+        print(f"qfc {args.verb}: config error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,188 @@
+"""Attitude control (11b) with a choice of the laws (14)-(19) for tau_bar.
+
+    tau = J^-1 (tau_bar - Xi w_eta(eta2_hat) + Lambda_eta eta2_hat + eta_d'' - eta3_hat)   (11b)
+
+with e = eta1 - eta_d (measured angles, psi unwrapped) and eps = eta2_hat - eta_d'. Laws, per axis q:
+
+- ``pid`` (14):   tau_bar = -(k1 int(e) + k2 e + k3 eps)           (minus-sign convention as (12))
+- ``sta`` (16):   s = eps + k1 e;  tau_bar = v - k2 [s]^(1/2);  v' = -k3 [s]^0            Table 1
+- ``ctc`` (17):   tau_bar = v - k1 [e]^(1/3) - k2 [eps]^(1/2);  v' = -k3 [e]^0 - k4 [eps]^0   Table 2
+- ``stsmc`` (18): s = eps + k1 [e]^(2/3);  tau_bar = v - k2 [s]^(1/2);  v' = -k3 [s]^0      Table 3
+- ``ntsmc`` (19): s = e + k1 [eps]^(3/2); tau_bar = v - k2 [s]^(1/3);  v' = -k3 [s]^0      Table 4
+
+Gains come from the table's rule for a chosen zeta (per axis) or are given explicitly. The integral
+states (v or int(e)) are integrated with explicit Euler at the loop's step.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from qfc.config import ConfigError, Section
+from qfc.messages import AttitudeReference, Measurement, StateEstimate
+from qfc.model import QBall2Params, w_eta
+from qfc.observers.hosm import spow
+from qfc.registry import register
+
+# Gain rules: coefficient and power of zeta for each gain, per set.
+CTC_TABLE_2 = {
+    1: ((25.0, 2 / 3), (15.0, 1 / 2), (2.3, 1.0), (1.1, 1.0)),
+    2: ((19.0, 2 / 3), (10.0, 1 / 2), (2.3, 1.0), (1.1, 1.0)),
+    3: ((13.0, 2 / 3), (7.5, 1 / 2), (2.3, 1.0), (1.1, 1.0)),
+    4: ((7.0, 2 / 3), (5.0, 1 / 2), (2.3, 1.0), (1.1, 1.0)),
+}
+NTSMC_TABLE_4 = {
+    1: ((20.0, -1 / 2), (4.4, 2 / 3), (2.5, 1.0)),
+    2: ((28.7, -1 / 2), (4.5, 2 / 3), (2.0, 1.0)),
+    3: ((7.7, -1 / 2), (7.5, 2 / 3), (2.0, 1.0)),
+    4: ((1.0, -1 / 2), (16.0, 2 / 3), (7.0, 1.0)),
+}
+SUPER_TWISTING_TABLE = ((1.5, 1 / 2), (1.1, 1.0))  # Tables 1 and 3: k2, k3 (k1 > 0 is free)
+
+
+def gains_from_rule(rule, zeta: np.ndarray) -> np.ndarray:
+    """(n_gains, 3) gains from ((coefficient, power), ...) and zeta per axis (3,)."""
+    return np.array([c * zeta**p for c, p in rule])
+
+
+class AttitudeLaw:
+    """tau_bar for the three axes from (e, eps); state shape (N, 3)."""
+
+    n_gains = 0
+
+    def __init__(self, gains: np.ndarray, n_vehicles: int):
+        gains = np.asarray(gains, dtype=float)
+        if gains.shape == (self.n_gains,):
+            gains = np.tile(gains[:, None], (1, 3))
+        if gains.shape != (self.n_gains, 3) or np.any(gains <= 0) or not np.all(np.isfinite(gains)):
+            raise ValueError(f"{type(self).__name__} needs {self.n_gains} positive gains per axis, got {gains}")
+        self.k = gains
+        self.v = np.zeros((n_vehicles, 3))
+
+    def step(self, e: np.ndarray, eps: np.ndarray, dt: float) -> np.ndarray:
+        raise NotImplementedError
+
+
+class PIDLaw(AttitudeLaw):
+    """(14), Hurwitz (15) with the minus-sign convention."""
+
+    n_gains = 3
+
+    def step(self, e, eps, dt):
+        k1, k2, k3 = self.k
+        self.v = self.v + dt * e
+        return -(k1 * self.v + k2 * e + k3 * eps)
+
+
+class CTCLaw(AttitudeLaw):
+    """Continuous twisting (17)."""
+
+    n_gains = 4
+
+    def step(self, e, eps, dt):
+        k1, k2, k3, k4 = self.k
+        tau_bar = self.v - k1 * spow(e, 1 / 3) - k2 * spow(eps, 1 / 2)
+        self.v = self.v + dt * (-k3 * np.sign(e) - k4 * np.sign(eps))
+        return tau_bar
+
+
+class SlidingSurfaceLaw(AttitudeLaw):
+    """Shared form of (16), (18), (19): tau_bar = v - k2 [s]^a, v' = -k3 [s]^0, s from (e, eps)."""
+
+    n_gains = 3
+    output_power = 0.5
+
+    def surface(self, e, eps):
+        raise NotImplementedError
+
+    def step(self, e, eps, dt):
+        k2, k3 = self.k[1], self.k[2]
+        s = self.surface(e, eps)
+        tau_bar = self.v - k2 * spow(s, self.output_power)
+        self.v = self.v + dt * (-k3 * np.sign(s))
+        return tau_bar
+
+
+class STALaw(SlidingSurfaceLaw):
+    """Super-twisting on s = eps + k1 e (16)."""
+
+    def surface(self, e, eps):
+        return eps + self.k[0] * e
+
+
+class STSMCLaw(SlidingSurfaceLaw):
+    """Singular terminal sliding mode, s = eps + k1 [e]^(2/3) (18)."""
+
+    def surface(self, e, eps):
+        return eps + self.k[0] * spow(e, 2 / 3)
+
+
+class NTSMCLaw(SlidingSurfaceLaw):
+    """Nonsingular terminal sliding mode, s = e + k1 [eps]^(3/2), tau_bar = v - k2 [s]^(1/3) (19)."""
+
+    output_power = 1 / 3
+
+    def surface(self, e, eps):
+        return e + self.k[0] * spow(eps, 3 / 2)
+
+
+def law_gains(law: str, s: Section) -> np.ndarray:
+    """Explicit ``gains`` (one list per axis or one for all), or the table rule for ``zeta``."""
+    n = LAWS[law].n_gains
+    if "gains" in s.table:
+        raw = s.table["gains"]
+        if isinstance(raw, list) and raw and all(isinstance(r, list) for r in raw):
+            if len(raw) != 3:
+                raise s._fail("gains", "give one list per axis (phi, theta, psi) or one list for all")
+            rows = [Section({"g": r}, s.source).vector("g", n, lo=0.0) for r in raw]
+            return np.array(rows).T
+        return np.array(s.vector("gains", n, lo=0.0))
+    zeta = np.array(s.vector("zeta", 3, lo=0.0))
+    if np.any(zeta <= 0):
+        raise s._fail("zeta", "must be > 0")
+    gain_set = s.integer("gain_set", 1, lo=1, hi=4)
+    if law == "ctc":
+        return gains_from_rule(CTC_TABLE_2[gain_set], zeta)
+    if law == "ntsmc":
+        return gains_from_rule(NTSMC_TABLE_4[gain_set], zeta)
+    if law in ("sta", "stsmc"):
+        k1 = np.array(s.vector("k1", 3, lo=0.0))
+        return np.vstack([k1[None, :], gains_from_rule(SUPER_TWISTING_TABLE, zeta)])
+    raise s._fail("zeta", f"the {law} law has no gain table; give gains = [k1, k2, k3]")
+
+
+LAWS: dict[str, type[AttitudeLaw]] = {
+    "pid": PIDLaw, "sta": STALaw, "ctc": CTCLaw, "stsmc": STSMCLaw, "ntsmc": NTSMCLaw,
+}
+
+
+class AttitudeController:
+    """(11b) around one of the laws."""
+
+    def __init__(self, params: QBall2Params, law: AttitudeLaw):
+        self.p = params
+        self.law = law
+
+    @classmethod
+    def from_config(cls, s: Section, params: QBall2Params, n: int, dt: float) -> AttitudeController:
+        name = s.string("type")
+        s.check_known({"type", "zeta", "gain_set", "gains", "k1"})
+        try:
+            return cls(params, LAWS[name](law_gains(name, s), n))
+        except ValueError as exc:
+            if isinstance(exc, ConfigError):
+                raise
+            raise ConfigError(f"{s.where} gains: {exc}") from None
+
+    def step(self, ref: AttitudeReference, est: StateEstimate, meas: Measurement, dt: float) -> np.ndarray:
+        p = self.p
+        e = meas.eta1 - ref.angles
+        eps = est.eta2 - ref.rates
+        tau_bar = self.law.step(e, eps, dt)
+        return p.inertia * (
+            tau_bar - p.Xi * w_eta(est.eta2) + p.Lambda_eta * est.eta2 + ref.accelerations - est.eta3
+        )
+
+
+for _name in LAWS:
+    register("attitude_controller", _name)(AttitudeController)

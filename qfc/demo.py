@@ -1,0 +1,44 @@
+"""``qfc demo``: plant and companion as two processes over UDP loopback, then the RMS table (21)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from qfc.metrics import format_table, index_table, tracking_errors
+from qfc.procs import fly_pair
+from qfc.scenario import load_scenario
+from sitl.truthlog import read_truth
+
+
+def run_demo(scenario: str, realtime: bool = False, duration: float | None = None, seed: int | None = None,
+             out: Path | None = None) -> int:
+    from qfc.cli import build_stack
+
+    scn = load_scenario(scenario)
+    out = out or Path("runs") / f"demo-{time.strftime('%Y%m%d-%H%M%S')}"
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "truth.csv"
+    common = ["--scenario", scn.source] + (["--realtime"] if realtime else []) + \
+        (["--duration", str(duration)] if duration else [])
+    plant_args = common + (["--seed", str(seed)] if seed is not None else [])
+    mode = "real time" if realtime else "lockstep"
+    print(f"qfc demo: {scn.name} ({scn.description}), {mode}; logs in {out}", flush=True)
+    try:
+        plant, fly, wall = fly_pair(plant_args, common, log)
+    except KeyboardInterrupt:
+        print("\nqfc demo: interrupted; plant and companion stopped", flush=True)
+        return 130
+    if plant.proc.returncode != 0 or fly.proc.returncode != 0:
+        print(f"qfc demo: plant exited {plant.proc.returncode}, companion {fly.proc.returncode}")
+        return 1
+    truth = read_truth(log)
+    stack, _ = build_stack(scn.source, None, None)
+    table = index_table(truth["t"], tracking_errors(truth, stack.trajectory))
+    sim = truth["t"][-1] + (truth["t"][1] - truth["t"][0])
+    print()
+    print(format_table(table, f"RMS index (21), DeltaT = 2 s, from t = 5 s; {scn.name}, seed "
+                              f"{seed if seed is not None else scn.seed}, {mode}"))
+    print(f"\n{len(truth['t'])} steps, {sim:.1f} s simulated in {wall:.1f} s wall "
+          f"({len(truth['t']) / wall:.0f} steps/s, {sim / wall:.2f}x real time)")
+    return 0

@@ -1,0 +1,249 @@
+"""The companion's loop: pose in -> observer -> position and attitude control -> allocation -> thrusts out.
+
+:class:`FlightStack` is the per-tick pipeline over N vehicles with no I/O (the real-time process runs it
+with N = 1; a batch runner can run many vehicles through the same code). :class:`Companion` puts it on
+the wire: it receives ATT_POS_MOCAP, converts frames (qfc.wire), ticks the stack and answers with
+HIL_ACTUATOR_CONTROLS, in lockstep or in real time. Telemetry taps the loop through ``taps``: callables
+that receive each :class:`TickRecord` and must not block.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from qfc import registry
+from qfc.actuators import RotorModel
+from qfc.config import Section, load_toml, merge, resolve
+from qfc.messages import (
+    AttitudeReference,
+    Measurement,
+    Reference,
+    RotorThrusts,
+    StateEstimate,
+    Wrench,
+)
+from qfc.model import QBall2Params, mixer_matrix
+from qfc.wire import mavlink as wire
+from qfc.wire.frames import YawUnwrapper
+from qfc.wire.mavlink import mavlink2
+
+
+@dataclass
+class TickRecord:
+    """Everything one tick produced, as named messages (what telemetry sees)."""
+
+    measurement: Measurement
+    reference: Reference
+    estimate: StateEstimate
+    attitude_reference: AttitudeReference
+    wrench: Wrench
+    rotors: RotorThrusts
+
+
+MODULE_SECTIONS = ("trajectory", "observer", "position_controller", "attitude_controller", "allocation")
+
+
+def companion_config(
+    name: str | Path = "default", overrides: dict[str, Any] | None = None
+) -> tuple[dict[str, Any], str]:
+    path = resolve(name, "companion")
+    return merge(load_toml(path), overrides or {}), str(path)
+
+
+class FlightStack:
+    """Observer, controllers and allocation for N vehicles, built by name from a companion config."""
+
+    def __init__(self, config: dict[str, Any], source: str, params: QBall2Params, n_vehicles: int = 1,
+                 dt: float = 0.002):
+        self.p = params
+        self.n = n_vehicles
+        self.dt_nominal = dt
+        root = Section(config, source)
+        root.check_known(set(MODULE_SECTIONS) | {"loop", "vehicle", "actuators"})
+        self.rotor_model = RotorModel.from_config(root.sub("actuators"), n_vehicles)
+        self.trajectory = registry.build("trajectory", root.sub("trajectory"), n_vehicles)
+        self.observer = registry.build("observer", root.sub("observer"), params, n_vehicles, dt)
+        self.position = registry.build("position_controller", root.sub("position_controller"), params,
+                                       n_vehicles, dt)
+        self.attitude = registry.build("attitude_controller", root.sub("attitude_controller"), params,
+                                       n_vehicles, dt)
+        self.allocation = registry.build("allocation", root.sub("allocation"), params, n_vehicles, dt)
+        self.modules = {k: root.sub(k).string("type") for k in MODULE_SECTIONS}
+        self._MT = mixer_matrix(params).T
+        self.applied = Wrench(np.full(n_vehicles, 0.0), np.zeros((n_vehicles, 3)))
+        self.last_t: float | None = None
+        self.nonfinite_outputs = 0
+        self.saturated_ticks = 0
+
+    def step(self, meas: Measurement) -> TickRecord:
+        dt = self.dt_nominal if self.last_t is None else meas.t - self.last_t
+        dt = min(max(dt, 1e-5), 10 * self.dt_nominal)
+        self.last_t = meas.t
+        est = self.observer.step(meas, self.applied, dt)
+        ref = self.trajectory.evaluate(meas.t)
+        att = self.position.step(ref, est, meas, dt)
+        torque = self.attitude.step(att, est, meas, dt)
+        wrench = Wrench(att.thrust, torque)
+        rotors = self.allocation.step(wrench)
+        bad = ~np.all(np.isfinite(rotors.thrust), axis=1)
+        if np.any(bad):  # never send NaN: fall back to hover thrust and count it
+            self.nonfinite_outputs += int(bad.sum())
+            rotors.thrust[bad] = self.p.hover_thrust
+        self.saturated_ticks += int(rotors.saturated.sum())
+        # What the rotors will deliver over the next step, as the observer's model input.
+        applied = self.rotor_model.step(rotors.thrust, self.dt_nominal) @ self._MT
+        self.applied = Wrench(applied[:, 0], applied[:, 1:4])
+        return TickRecord(meas, ref, est, att, wrench, rotors)
+
+
+class LoopStats:
+    """Loop health: latency from pose received to thrust sent, and missed deadlines."""
+
+    def __init__(self, period: float):
+        self.period = period
+        self.latencies: list[float] = []
+        self.missed = 0
+        self.skipped_poses = 0
+        self.ticks = 0
+
+    def record(self, latency: float) -> None:
+        self.ticks += 1
+        self.latencies.append(latency)
+        if latency > self.period:
+            self.missed += 1
+
+    def summary(self) -> str:
+        if not self.latencies:
+            return "no ticks"
+        lat = np.array(self.latencies) * 1e6
+        return (
+            f"ticks={self.ticks} latency_us median={np.median(lat):.0f} p99={np.percentile(lat, 99):.0f} "
+            f"max={lat.max():.0f} missed_deadlines={self.missed} skipped_poses={self.skipped_poses}"
+        )
+
+
+class Companion:
+    """The real-time loop process (``qfc fly``)."""
+
+    def __init__(
+        self,
+        stack: FlightStack,
+        plant: tuple[str, int],
+        lockstep: bool = True,
+        bind: tuple[str, int] = ("127.0.0.1", 0),
+        duration: float | None = None,
+        idle_timeout: float = 5.0,
+        verbose: bool = True,
+    ):
+        self.stack = stack
+        self.lockstep = lockstep
+        self.duration = duration
+        self.idle_timeout = idle_timeout
+        self.verbose = verbose
+        self.endpoint = wire.Endpoint(
+            bind, wire.COMPANION_SYSID, wire.COMPANION_COMPID, peer=plant,
+            expected={"ATT_POS_MOCAP": wire.PLANT_SYSID},
+        )
+        self.unwrap = YawUnwrapper(1)
+        self.stats = LoopStats(stack.dt_nominal)
+        self.taps: list[Callable[[TickRecord], None]] = []
+        self.last_time_usec: int | None = None
+        self.last_answer: mavlink2.MAVLink_message | None = None
+        self.armed = False
+        self._stop = False
+        self.last_heartbeat = 0.0
+
+    def heartbeat(self) -> None:
+        now = time.monotonic()
+        if now - self.last_heartbeat >= 1.0:
+            self.last_heartbeat = now
+            self.endpoint.send(mavlink2.MAVLink_heartbeat_message(
+                mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID,
+                wire.ARMED_FLAG if self.armed else 0, 0, mavlink2.MAV_STATE_ACTIVE, 3))
+
+    def hello(self) -> None:
+        """Tell the plant where we are (disarmed, zero thrust) until the first pose arrives."""
+        self.endpoint.send(wire.actuator_message(0, np.zeros(4), False, self.lockstep))
+
+    def tick(self, msg: mavlink2.MAVLink_message, received: float) -> None:
+        pose = wire.decode_pose(msg)
+        if pose is None:
+            self.endpoint.counters["nonfinite"] += 1
+            return
+        if self.last_time_usec is not None and pose.time_usec <= self.last_time_usec:
+            if pose.time_usec == self.last_time_usec and self.last_answer is not None:
+                self.endpoint.send(self.last_answer)  # the plant resent a pose: our answer was lost
+            else:
+                self.endpoint.counters["time_backwards"] += 1
+            return
+        self.last_time_usec = pose.time_usec
+        eta1 = pose.eta1[None, :].copy()
+        eta1[:, 2] = self.unwrap.step(eta1[:, 2])
+        meas = Measurement(pose.time_usec * 1e-6, pose.position[None, :], eta1)
+        record = self.stack.step(meas)
+        self.armed = True
+        fraction = np.minimum(np.maximum(record.rotors.thrust[0] / self.stack.p.T_max, 0.0), 1.0)
+        self.last_answer = wire.actuator_message(pose.time_usec, fraction, True, self.lockstep)
+        self.endpoint.send(self.last_answer)
+        self.stats.record(time.perf_counter() - received)
+        for tap in self.taps:
+            tap(record)
+
+    def run(self) -> int:
+        def on_signal(signum, frame):
+            self._stop = True
+
+        old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        rc = 0
+        last_pose_wall = time.monotonic()
+        started = False
+        try:
+            if self.verbose:
+                mods = ", ".join(f"{k}={v}" for k, v in self.stack.modules.items())
+                print(f"[fly] {'lockstep' if self.lockstep else 'real time'} with plant at "
+                      f"{self.endpoint.peer[0]}:{self.endpoint.peer[1]}; {mods}", flush=True)
+            while not self._stop:
+                if not started:
+                    self.hello()
+                msgs = self.endpoint.poll(0.05 if not started else 0.5)
+                self.heartbeat()
+                poses = [(m, time.perf_counter()) for m, _ in msgs if m.get_type() == "ATT_POS_MOCAP"]
+                if poses:
+                    started = True
+                    last_pose_wall = time.monotonic()
+                    if not self.lockstep and len(poses) > 1:
+                        self.stats.skipped_poses += len(poses) - 1
+                        self.stats.missed += len(poses) - 1
+                        poses = poses[-1:]
+                    for m, received in poses:
+                        self.tick(m, received)
+                elif time.monotonic() - last_pose_wall > self.idle_timeout:
+                    if started:
+                        if self.verbose:
+                            print(f"[fly] no pose for {self.idle_timeout:g} s: the plant has stopped", flush=True)
+                    else:
+                        print(f"[fly] no pose from the plant at {self.endpoint.peer[0]}:{self.endpoint.peer[1]} "
+                              f"within {self.idle_timeout:g} s; is `qfc sitl` running?", flush=True)
+                        rc = 2
+                    break
+                if self.duration is not None and self.stack.last_t is not None and \
+                        self.stack.last_t >= self.duration - 1.5 * self.stack.dt_nominal:
+                    break
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+            # Disarm on the way out so that a real-time plant does not keep the last thrust.
+            self.endpoint.send(wire.actuator_message(self.last_time_usec or 0, np.zeros(4), False, self.lockstep))
+            self.endpoint.close()
+        if self.verbose:
+            print(f"[fly] {self.stats.summary()} saturated_ticks={self.stack.saturated_ticks} "
+                  f"nonfinite_outputs={self.stack.nonfinite_outputs}", flush=True)
+            print(f"[fly] wire: {self.endpoint.counters.summary()}", flush=True)
+        return rc

@@ -1,0 +1,68 @@
+"""Named messages between the loop's modules (as PX4's uORB topics): modules read and write these,
+never each other's insides. Every array has a leading vehicle axis N.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Measurement:
+    """Pose from the wire in thesis frames; psi unwrapped."""
+
+    t: float
+    position: np.ndarray  # (N, 3) xi1
+    eta1: np.ndarray  # (N, 3) phi, theta, psi
+
+
+@dataclass
+class Reference:
+    """Desired trajectory and its analytic derivatives."""
+
+    position: np.ndarray  # (N, 3) xi_d
+    velocity: np.ndarray  # (N, 3)
+    acceleration: np.ndarray  # (N, 3)
+    yaw: np.ndarray  # (N,) psi_d
+    yaw_rate: np.ndarray  # (N,)
+    yaw_acceleration: np.ndarray  # (N,)
+
+
+@dataclass
+class StateEstimate:
+    """Output of an observer: states and disturbance identifications (7)."""
+
+    xi1: np.ndarray  # (N, 3) position
+    xi2: np.ndarray  # (N, 3) velocity
+    xi3: np.ndarray  # (N, 3) d_xi estimate
+    eta1: np.ndarray  # (N, 3) angles
+    eta2: np.ndarray  # (N, 3) angular rates
+    eta3: np.ndarray  # (N, 3) d_eta estimate
+
+
+@dataclass
+class AttitudeReference:
+    """Output of the position controller (10): main thrust and desired angles with derivatives."""
+
+    thrust: np.ndarray  # (N,) u_z in N
+    angles: np.ndarray  # (N, 3) phi*, theta*, psi_d
+    rates: np.ndarray  # (N, 3)
+    accelerations: np.ndarray  # (N, 3)
+
+
+@dataclass
+class Wrench:
+    """Main thrust and body moments, the input of the mixer (2)."""
+
+    thrust: np.ndarray  # (N,) u_z
+    torque: np.ndarray  # (N, 3) tau_phi, tau_theta, tau_psi
+
+
+@dataclass
+class RotorThrusts:
+    """Per-rotor thrust commands in N after allocation."""
+
+    thrust: np.ndarray  # (N, 4)
+    saturated: np.ndarray  # (N,) bool: the allocation had to give something up

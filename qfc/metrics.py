@@ -1,0 +1,58 @@
+"""Performance indices of the thesis, computed from the plant's ground-truth log.
+
+RMS index (21): F_RMS(t) = ( (1/DeltaT) int_{t-DeltaT}^{t} ||F(s)||^2 ds )^(1/2), DeltaT = 2 s, and its
+min / mean / max from the take-off time t_o = 5 s on (Table 5). Averaging over n_t trials follows (20):
+the index functions are averaged sample-wise over trials first.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from qfc.trajectory import Trajectory
+
+AXES = ("x", "y", "z", "xi", "psi")
+
+
+def tracking_errors(truth: dict[str, np.ndarray], trajectory: Trajectory) -> dict[str, np.ndarray]:
+    """Per-sample errors e_x, e_y, e_z, ||e_xi|| and e_psi (wrapped to (-pi, pi]) against the reference."""
+    t = truth["t"]
+    ref = np.array([np.concatenate([r[0], [r[3]]]) for r in (trajectory.point(ti) for ti in t)])
+    ex, ey, ez = truth["x"] - ref[:, 0], truth["y"] - ref[:, 1], truth["z"] - ref[:, 2]
+    epsi = np.angle(np.exp(1j * (truth["psi"] - ref[:, 3])))
+    return {"x": ex, "y": ey, "z": ez, "xi": np.sqrt(ex**2 + ey**2 + ez**2), "psi": epsi}
+
+
+def rms_index(t: np.ndarray, error: np.ndarray, window: float = 2.0) -> np.ndarray:
+    """(21) on a uniformly sampled signal: moving RMS over the trailing ``window`` seconds."""
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+    n = max(1, int(round(window / dt)))
+    sq = np.concatenate([[0.0], np.cumsum(error**2)])
+    idx = np.arange(1, len(error) + 1)
+    lo = np.maximum(idx - n, 0)
+    return np.sqrt((sq[idx] - sq[lo]) / (idx - lo))
+
+
+def index_table(
+    t: np.ndarray, errors: dict[str, np.ndarray], t0: float = 5.0, window: float = 2.0
+) -> dict[str, dict[str, float]]:
+    """min / mean / max of the RMS index (21) after ``t0``, and the plain RMS after ``t0``, per axis."""
+    mask = t >= t0
+    out = {}
+    for axis, e in errors.items():
+        idx = rms_index(t, e, window)[mask]
+        out[axis] = {
+            "min": float(idx.min()), "mean": float(idx.mean()), "max": float(idx.max()),
+            "rms": float(np.sqrt(np.mean(e[mask] ** 2))),
+        }
+    return out
+
+
+def format_table(table: dict[str, dict[str, float]], title: str = "") -> str:
+    lines = [title] if title else []
+    lines.append(f"{'axis':<6}{'min(e_RMS)':>12}{'e_RMS-Mean':>12}{'max(e_RMS)':>12}{'RMS':>12}")
+    for axis, row in table.items():
+        unit = "rad" if axis == "psi" else "m"
+        lines.append(f"{axis:<6}{row['min']:>12.5f}{row['mean']:>12.5f}{row['max']:>12.5f}{row['rms']:>12.5f}"
+                     f"  {unit}")
+    return "\n".join(lines)

@@ -1,0 +1,71 @@
+"""Full finite-time sliding-mode observer, FT-SMO (6).
+
+    xi1_hat'  = xi2_hat + K1 [e_xi]^(2/3)                                   (6a)
+    xi2_hat'  = g_xi(eta1) u_z/m - G - Lambda_xi xi2_hat + xi3_hat + K2 [e_xi]^(1/3)   (6b)
+    xi3_hat'  = K3 [e_xi]^0                                                 (6c)
+    eta1_hat' = eta2_hat + K4 [e_eta]^(2/3)                                 (6d)
+    eta2_hat' = J tau + Xi w_eta(eta2_hat) - Lambda_eta eta2_hat + eta3_hat + K5 [e_eta]^(1/3) (6e)
+    eta3_hat' = K6 [e_eta]^0                                                (6f)
+
+with e_xi = xi1 - xi1_hat and e_eta = eta1 - eta1_hat (measured minus estimated). The model terms use the
+estimated velocities (the true ones are not measured) and the wrench the loop commanded on the previous
+tick. xi3_hat and eta3_hat identify the disturbances d_xi, d_eta (7). Gains: see qfc.observers.hosm.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from qfc.config import Section
+from qfc.messages import Measurement, StateEstimate, Wrench
+from qfc.model import QBall2Params, g_xi, w_eta
+from qfc.observers.hosm import LEVANT_RECURSIVE, SecondOrderDifferentiator, levant_gains
+from qfc.registry import register
+
+
+@register("observer", "ftsmo")
+class FTSMO:
+    def __init__(
+        self,
+        params: QBall2Params,
+        n_vehicles: int = 1,
+        lipschitz_xi: float = 10.0,
+        lipschitz_eta: float = 10.0,
+        recursive: tuple[float, float, float] = LEVANT_RECURSIVE,
+    ):
+        self.p = params
+        self.gains_xi = levant_gains(lipschitz_xi, recursive)
+        self.gains_eta = levant_gains(lipschitz_eta, recursive)
+        # One differentiator over the six channels (x, y, z, phi, theta, psi): (6a)-(6c) and (6d)-(6f)
+        # have the same form, so a single step serves both.
+        gains = np.concatenate([np.tile(self.gains_xi[:, None], (1, 3)), np.tile(self.gains_eta[:, None], (1, 3))],
+                               axis=1)
+        self.hosm = SecondOrderDifferentiator(n_vehicles, 6, gains)
+        self._gravity = np.array([0.0, 0.0, params.g])
+        self._damping = np.concatenate([params.Lambda_xi, params.Lambda_eta])
+        self._y = np.zeros((n_vehicles, 6))
+        self._u = np.zeros((n_vehicles, 6))
+
+    @classmethod
+    def from_config(cls, s: Section, params: QBall2Params, n: int, dt: float) -> FTSMO:
+        s.check_known({"type", "delta", "delta_xi", "delta_eta", "recursive_coefficients"})
+        delta = s.number("delta", 10.0, lo=0.0, lo_open=True)
+        rec = s.vector("recursive_coefficients", 3, LEVANT_RECURSIVE, lo=0.0)
+        return cls(params, n, s.number("delta_xi", delta, lo=0.0, lo_open=True),
+                   s.number("delta_eta", delta, lo=0.0, lo_open=True), tuple(rec))
+
+    def step(self, meas: Measurement, wrench: Wrench, dt: float) -> StateEstimate:
+        p = self.p
+        z2 = self.hosm.z2
+        u, y = self._u, self._y
+        u[:, 0:3] = g_xi(meas.eta1) * (wrench.thrust / p.mass)[:, None] - self._gravity
+        u[:, 3:6] = p.J_inv * wrench.torque + p.Xi * w_eta(z2[:, 3:6])
+        u -= self._damping * z2
+        y[:, 0:3] = meas.position
+        y[:, 3:6] = meas.eta1
+        self.hosm.step(y, u, dt)
+        return self.estimate()
+
+    def estimate(self) -> StateEstimate:
+        h = self.hosm
+        return StateEstimate(h.z1[:, 0:3], h.z2[:, 0:3], h.z3[:, 0:3], h.z1[:, 3:6], h.z2[:, 3:6], h.z3[:, 3:6])

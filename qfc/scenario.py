@@ -1,0 +1,56 @@
+"""Scenario files (configs/scenarios/NAME.toml): a whole flight in one place.
+
+    [scenario]   description, duration (s), seed, profile (configs/sitl/), companion (configs/companion/)
+    [plant] [mocap] [disturbances] [gusts] [[faults]]        -> override the plant profile
+    [trajectory] [observer] [position_controller] [attitude_controller] [allocation]
+                                                             -> override the companion config
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from qfc.config import ConfigError, Section, load_toml, resolve
+
+PLANT_TABLES = ("plant", "mocap", "disturbances", "gusts", "faults")
+COMPANION_TABLES = (
+    "trajectory", "observer", "position_controller", "attitude_controller", "allocation", "actuators",
+)
+
+
+@dataclass
+class Scenario:
+    name: str
+    source: str
+    description: str = ""
+    duration: float = 60.0
+    seed: int = 1
+    profile: str = "realistic"
+    companion: str = "default"
+    plant_overrides: dict[str, Any] = field(default_factory=dict)
+    companion_overrides: dict[str, Any] = field(default_factory=dict)
+
+
+def load_scenario(name: str | Path) -> Scenario:
+    path = resolve(name, "scenarios")
+    data = load_toml(path)
+    src = str(path)
+    head = Section(data.get("scenario"), src, ("scenario",))
+    head.check_known({"description", "duration", "seed", "profile", "companion"})
+    unknown = set(data) - {"scenario", *PLANT_TABLES, *COMPANION_TABLES}
+    if unknown:
+        raise ConfigError(f"{src} [{sorted(unknown)[0]}]: unknown table (known: scenario, "
+                          f"{', '.join(PLANT_TABLES + COMPANION_TABLES)})")
+    return Scenario(
+        name=path.stem,
+        source=src,
+        description=head.string("description", ""),
+        duration=head.number("duration", 60.0, lo=0.0, lo_open=True),
+        seed=head.integer("seed", 1, lo=0),
+        profile=head.string("profile", "realistic"),
+        companion=head.string("companion", "default"),
+        plant_overrides={k: data[k] for k in PLANT_TABLES if k in data},
+        companion_overrides={k: data[k] for k in COMPANION_TABLES if k in data},
+    )

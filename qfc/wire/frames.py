@@ -1,0 +1,79 @@
+"""Frame conversion between the thesis frames and the MAVLink wire frames (SPEC section 8).
+
+The thesis uses world x forward, y left, z up and body axes aligned with it at zero attitude
+(FLU-like). MAVLink uses world NED and body FRD. Both conversions flip y and z:
+
+    p_ned = P p_thesis,   R_ned_frd = P R_thesis P,   P = diag(1, -1, -1).
+
+Since P R_z(psi) P = R_z(-psi), P R_y(theta) P = R_y(-theta) and P R_x(phi) P = R_x(phi), the Z-Y-X
+Euler angles map as (phi, theta, psi)_ned = (phi, -theta, -psi)_thesis. This module is the only place
+in qfc or sitl that knows about the wire frames. Quaternions on the wire are (w, x, y, z).
+
+The Euler <-> quaternion conversions are the closed-form Z-Y-X formulas rather than scipy's Rotation: they
+run on every pose at 500 Hz and scipy's per-call overhead for one vehicle was a fifth of the lockstep step
+budget. tests/test_frames.py checks them against scipy.spatial.transform.Rotation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_FLIP = np.array([1.0, -1.0, -1.0])
+
+
+def position_to_ned(position: np.ndarray) -> np.ndarray:
+    """Thesis world (x fwd, y left, z up) -> NED, (N, 3)."""
+    return position * _FLIP
+
+
+def position_from_ned(position_ned: np.ndarray) -> np.ndarray:
+    """NED -> thesis world, (N, 3)."""
+    return position_ned * _FLIP
+
+
+def euler_to_quaternion_ned(eta1: np.ndarray) -> np.ndarray:
+    """Thesis Euler angles (phi, theta, psi), (N, 3) -> wire quaternion (w, x, y, z) of FRD in NED, (N, 4)."""
+    half = 0.5 * (eta1 * _FLIP)
+    c = np.cos(half)
+    s = np.sin(half)
+    cr, cp, cy = c[:, 0], c[:, 1], c[:, 2]
+    sr, sp, sy = s[:, 0], s[:, 1], s[:, 2]
+    q = np.empty((len(eta1), 4))
+    q[:, 0] = cr * cp * cy + sr * sp * sy
+    q[:, 1] = sr * cp * cy - cr * sp * sy
+    q[:, 2] = cr * sp * cy + sr * cp * sy
+    q[:, 3] = cr * cp * sy - sr * sp * cy
+    return q
+
+
+def quaternion_ned_to_euler(q_wxyz: np.ndarray) -> np.ndarray:
+    """Wire quaternion (w, x, y, z), (N, 4) -> thesis Euler angles (phi, theta, psi), psi in (-pi, pi]."""
+    w, x, y, z = q_wxyz[:, 0], q_wxyz[:, 1], q_wxyz[:, 2], q_wxyz[:, 3]
+    eta1 = np.empty((len(q_wxyz), 3))
+    eta1[:, 0] = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    eta1[:, 1] = -np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
+    eta1[:, 2] = -np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    # -(-pi) would give +pi at the branch cut's other side; keep psi in (-pi, pi].
+    eta1[:, 2] = np.where(eta1[:, 2] <= -np.pi, eta1[:, 2] + 2 * np.pi, eta1[:, 2])
+    return eta1
+
+
+class YawUnwrapper:
+    """Turns the wire's psi in (-pi, pi] into a continuous angle (SPEC section 4).
+
+    After a rotor failure the vehicle spins and psi grows without bound; the controller needs the
+    unwrapped angle. State: the last unwrapped yaw per vehicle, (N,).
+    """
+
+    def __init__(self, n_vehicles: int):
+        self.last = np.zeros(n_vehicles)
+        self.started = False
+
+    def step(self, psi_wrapped: np.ndarray) -> np.ndarray:
+        if not self.started:
+            self.last = psi_wrapped.astype(float).copy()
+            self.started = True
+            return self.last.copy()
+        delta = np.remainder(psi_wrapped - self.last + np.pi, 2 * np.pi) - np.pi
+        self.last = self.last + delta
+        return self.last.copy()

@@ -1,0 +1,88 @@
+"""Disturbances that act on the plant: the thesis's sinusoid set (74)/(75) and the lab fan's gusts.
+
+Both return accelerations (d_xi, d_eta) of (1), shape (N, 3) each.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from qfc.model import QBall2Params
+
+_W = (0.2, 0.3, 0.4, 2.0, 3.0, 4.0)  # omega_1..omega_6 of (74), rad/s
+
+
+class SinusoidDisturbance:
+    """The (74) set, or (75) which changes d_theta's offset from 3 to 2, times ``scale``.
+
+    d_x = 0.2 + 0.1[sin w1 t + cos w6 t]          d_phi   = -2 - 0.5[cos w3 t + sin w6 t]
+    d_y = -0.2 + 0.1[sin w5 t - cos w2 t]         d_theta = 3 - 0.5[sin w1 t - cos w5 t]   (75: 2 - ...)
+    d_z = -2 - sin w3 t + cos w4 t                d_psi   = 1.5 + 0.5[sin w2 t + cos w4 t]
+    """
+
+    def __init__(self, variant: str = "74", scale: float = 1.0):
+        if variant not in ("74", "75"):
+            raise ValueError(f"sinusoid variant must be '74' or '75', got {variant!r}")
+        self.theta_offset = 3.0 if variant == "74" else 2.0
+        self.scale = scale
+
+    def __call__(self, t: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+        w1, w2, w3, w4, w5, w6 = _W
+        s, c = np.sin, np.cos
+        d_xi = np.array(
+            [
+                0.2 + 0.1 * (s(w1 * t) + c(w6 * t)),
+                -0.2 + 0.1 * (s(w5 * t) - c(w2 * t)),
+                -2.0 - s(w3 * t) + c(w4 * t),
+            ]
+        )
+        d_eta = np.array(
+            [
+                -2.0 - 0.5 * (c(w3 * t) + s(w6 * t)),
+                self.theta_offset - 0.5 * (s(w1 * t) - c(w5 * t)),
+                1.5 + 0.5 * (s(w2 * t) + c(w4 * t)),
+            ]
+        )
+        return np.tile(self.scale * d_xi, (n, 1)), np.tile(self.scale * d_eta, (n, 1))
+
+
+class FanGusts:
+    """Wind from the lab's industrial fan along the x-y diagonal (thesis 2.3.3, Fig. 44).
+
+    The wind speed is an Ornstein-Uhlenbeck process around ``mean_speed`` with time constant ``tau``,
+    kept within [min_speed, max_speed] (the thesis measured 2.1-4.2 m/s). The wind acts through the
+    model's damping terms: the drag -Lambda_xi xi2 of (1) becomes -Lambda_xi (xi2 - v_wind), i.e.
+    d_xi = drag_gain * Lambda_xi v_wind.
+    """
+
+    def __init__(
+        self,
+        params: QBall2Params,
+        rng: np.random.Generator,
+        mean_speed: float = 3.0,
+        min_speed: float = 2.0,
+        max_speed: float = 4.0,
+        sigma: float = 0.6,
+        tau: float = 2.0,
+        azimuth_deg: float = 45.0,
+        drag_gain: float = 1.0,
+    ):
+        self.rng = rng
+        self.mean = mean_speed
+        self.lo, self.hi = min_speed, max_speed
+        self.sigma, self.tau = sigma, tau
+        az = np.deg2rad(azimuth_deg)
+        self.direction = np.array([np.cos(az), np.sin(az), 0.0])
+        self.gain = drag_gain * params.Lambda_xi
+        self.speed = mean_speed
+
+    def step(self, dt: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+        a = np.exp(-dt / self.tau)
+        noise = self.sigma * np.sqrt(1.0 - a * a) * self.rng.standard_normal()
+        self.speed = float(np.clip(self.mean + a * (self.speed - self.mean) + noise, self.lo, self.hi))
+        d_xi = self.gain * self.direction * self.speed
+        return np.tile(d_xi, (n, 1)), np.zeros((n, 3))
+
+    @property
+    def wind(self) -> np.ndarray:
+        return self.direction * self.speed

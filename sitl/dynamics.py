@@ -1,0 +1,119 @@
+"""Rigid-body dynamics of the QBall2 (1)-(3) with first-order rotors and ground contact.
+
+State per vehicle, shape (N, 16): xi1 (3), xi2 (3), eta1 (3), eta2 (3), rotor thrusts T (4).
+Integrated with classic RK4 over ``substeps`` equal sub-steps per call, so the accuracy does not depend
+on the rate at which the controller answers.
+
+Rotor i follows T_i' = omega_r (sat(T_cmd_i) - T_i) (Quanser models the Qball-X4 rotor as a first-order
+lag, omega_r = 15 rad/s); with ``rotor_bandwidth = None`` the rotor is ideal (T = sat(T_cmd)). The
+delivered thrust is (1 - gamma_i) T_i (3).
+
+Ground contact: the vehicle rests on a floor at z = 0. While it touches the floor and the net vertical
+acceleration points down, the floor holds it (no motion). A touchdown (z < 0 after a sub-step) sets it
+level on the floor at rest.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from qfc.model import QBall2Params, g_xi, mixer_matrix, w_eta
+
+XI1 = slice(0, 3)
+XI2 = slice(3, 6)
+ETA1 = slice(6, 9)
+ETA2 = slice(9, 12)
+ROTORS = slice(12, 16)
+STATE_SIZE = 16
+
+
+class QuadrotorDynamics:
+    """One integrator for N vehicles; ``step`` advances the state by ``dt``."""
+
+    def __init__(
+        self,
+        params: QBall2Params,
+        rotor_bandwidth: float | None,
+        ground: bool,
+        substeps: int = 2,
+    ):
+        self.p = params
+        self.M_T = mixer_matrix(params).T
+        self.rotor_bandwidth = rotor_bandwidth
+        self.ground = ground
+        self.substeps = substeps
+        self._gravity = np.array([0.0, 0.0, params.g])
+        self._Lxi = params.Lambda_xi
+        self._Leta = params.Lambda_eta
+        self._Jinv = params.J_inv
+        self._Xi = params.Xi
+
+    def derivative(
+        self,
+        s: np.ndarray,
+        thrust_cmd: np.ndarray,
+        gamma: np.ndarray,
+        d_xi: np.ndarray,
+        d_eta: np.ndarray,
+    ) -> np.ndarray:
+        ds = np.empty_like(s)
+        thrust = s[:, ROTORS]
+        wrench = ((1.0 - gamma) * thrust) @ self.M_T
+        xi2 = s[:, XI2]
+        eta2 = s[:, ETA2]
+        acc = g_xi(s[:, ETA1]) * (wrench[:, 0:1] / self.p.mass) - self._gravity - self._Lxi * xi2 + d_xi
+        ds[:, XI1] = xi2
+        ds[:, XI2] = acc
+        ds[:, ETA1] = eta2
+        ds[:, ETA2] = self._Jinv * wrench[:, 1:4] + self._Xi * w_eta(eta2) - self._Leta * eta2 + d_eta
+        if self.rotor_bandwidth is None:
+            ds[:, ROTORS] = 0.0
+        else:
+            ds[:, ROTORS] = self.rotor_bandwidth * (thrust_cmd - thrust)
+        if self.ground:
+            held = (s[:, 2] <= 0.0) & (acc[:, 2] <= 0.0)
+            if held.any():
+                ds[held, 0:12] = 0.0
+        return ds
+
+    def contact(self, s: np.ndarray) -> np.ndarray:
+        """(N,) bool: the vehicle touches the floor."""
+        return s[:, 2] <= 0.0
+
+    def step(
+        self,
+        s: np.ndarray,
+        thrust_cmd: np.ndarray,
+        gamma: np.ndarray,
+        d_xi: np.ndarray,
+        d_eta: np.ndarray,
+        dt: float,
+    ) -> np.ndarray:
+        """Advance (N, 16) state ``s`` by ``dt`` with the command, faults and disturbances held."""
+        thrust_cmd = np.minimum(np.maximum(thrust_cmd, 0.0), self.p.T_max)
+        s = s.copy()
+        if self.rotor_bandwidth is None:
+            s[:, ROTORS] = thrust_cmd
+        h = dt / self.substeps
+        f = self.derivative
+        for _ in range(self.substeps):
+            k1 = f(s, thrust_cmd, gamma, d_xi, d_eta)
+            k2 = f(s + 0.5 * h * k1, thrust_cmd, gamma, d_xi, d_eta)
+            k3 = f(s + 0.5 * h * k2, thrust_cmd, gamma, d_xi, d_eta)
+            k4 = f(s + h * k3, thrust_cmd, gamma, d_xi, d_eta)
+            s = s + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            if self.ground:
+                below = s[:, 2] < 0.0
+                if np.any(below):
+                    s[below, 2] = 0.0
+                    s[below, 3:6] = 0.0
+                    s[below, 6:8] = 0.0
+                    s[below, 9:12] = 0.0
+        return s
+
+    def accelerations(
+        self, s: np.ndarray, gamma: np.ndarray, d_xi: np.ndarray, d_eta: np.ndarray
+    ) -> np.ndarray:
+        """(N, 6) linear and angular accelerations at state ``s`` (for the truth log)."""
+        ds = self.derivative(s, s[:, ROTORS], gamma, d_xi, d_eta)
+        return np.concatenate([ds[:, XI2], ds[:, ETA2]], axis=1)

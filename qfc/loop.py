@@ -23,6 +23,7 @@ from qfc.actuators import RotorModel
 from qfc.config import Section, load_toml, merge, resolve
 from qfc.messages import (
     AttitudeReference,
+    Diagnosis,
     Measurement,
     Reference,
     RotorThrusts,
@@ -45,9 +46,11 @@ class TickRecord:
     attitude_reference: AttitudeReference
     wrench: Wrench
     rotors: RotorThrusts
+    diagnosis: Diagnosis | None = None
 
 
 MODULE_SECTIONS = ("trajectory", "observer", "position_controller", "attitude_controller", "allocation")
+OPTIONAL_SECTIONS = ("diagnoser",)
 
 
 def companion_config(
@@ -66,7 +69,7 @@ class FlightStack:
         self.n = n_vehicles
         self.dt_nominal = dt
         root = Section(config, source)
-        root.check_known(set(MODULE_SECTIONS) | {"loop", "vehicle", "actuators"})
+        root.check_known(set(MODULE_SECTIONS) | set(OPTIONAL_SECTIONS) | {"loop", "vehicle", "actuators"})
         self.rotor_model = RotorModel.from_config(root.sub("actuators"), n_vehicles)
         self.trajectory = registry.build("trajectory", root.sub("trajectory"), n_vehicles)
         self.observer = registry.build("observer", root.sub("observer"), params, n_vehicles, dt)
@@ -75,7 +78,10 @@ class FlightStack:
         self.attitude = registry.build("attitude_controller", root.sub("attitude_controller"), params,
                                        n_vehicles, dt)
         self.allocation = registry.build("allocation", root.sub("allocation"), params, n_vehicles, dt)
-        self.modules = {k: root.sub(k).string("type") for k in MODULE_SECTIONS}
+        # Optional modules: present only when the config has their table.
+        self.diagnoser = (registry.build("diagnoser", root.sub("diagnoser"), params, n_vehicles, dt)
+                          if "diagnoser" in config else None)
+        self.modules = {k: root.sub(k).string("type") for k in MODULE_SECTIONS + OPTIONAL_SECTIONS if k in config}
         self._MT = mixer_matrix(params).T
         self.applied = Wrench(np.full(n_vehicles, 0.0), np.zeros((n_vehicles, 3)))
         self.last_t: float | None = None
@@ -87,6 +93,10 @@ class FlightStack:
         dt = min(max(dt, 1e-5), 10 * self.dt_nominal)
         self.last_t = meas.t
         est = self.observer.step(meas, self.applied, dt)
+        # The diagnoser sees the measurement, the estimate and the thrusts the rotors were expected to
+        # deliver over the last step (the rotor model's output for the commands sent).
+        diagnosis = (self.diagnoser.step(meas, est, self.rotor_model.thrust, dt)
+                     if self.diagnoser is not None else None)
         ref = self.trajectory.evaluate(meas.t)
         att = self.position.step(ref, est, meas, dt)
         torque = self.attitude.step(att, est, meas, dt)
@@ -100,7 +110,7 @@ class FlightStack:
         # What the rotors will deliver over the next step, as the observer's model input.
         applied = self.rotor_model.step(rotors.thrust, self.dt_nominal) @ self._MT
         self.applied = Wrench(applied[:, 0], applied[:, 1:4])
-        return TickRecord(meas, ref, est, att, wrench, rotors)
+        return TickRecord(meas, ref, est, att, wrench, rotors, diagnosis)
 
 
 class LoopStats:

@@ -66,3 +66,18 @@ class RotorThrusts:
 
     thrust: np.ndarray  # (N, 4)
     saturated: np.ndarray  # (N,) bool: the allocation had to give something up
+
+
+@dataclass
+class Diagnosis:
+    """Output of a fault diagnoser (Ch. 3), per rotor i = 1..4 in columns 0..3.
+
+    Residual channels are (z, phi, theta, psi) as in (38).
+    """
+
+    residuals: np.ndarray  # (N, 4) chi3 of (38)
+    filtered: np.ndarray  # (N, 4) moving-average test function mu(chi3)
+    detected: np.ndarray  # (N,) bool, detection (40)
+    alarms: np.ndarray  # (N, 4) bool, per-rotor alarm A_i (Algorithms 1, 2)
+    fault_estimate: np.ndarray  # (N, 4) f_hat (45), N
+    loe_estimate: np.ndarray  # (N, 4) gamma_hat_i = f_hat_i / T_i

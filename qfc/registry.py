@@ -12,7 +12,8 @@ from typing import Any
 
 from qfc.config import ConfigError, Section
 
-KINDS = ("trajectory", "observer", "position_controller", "attitude_controller", "allocation")
+KINDS = ("trajectory", "observer", "diagnoser", "position_controller", "attitude_controller", "allocation")
+OPTIONAL_KINDS = ("diagnoser",)  # a config may leave these out
 _REGISTRY: dict[str, dict[str, type]] = {k: {} for k in KINDS}
 
 
@@ -43,7 +44,11 @@ def build(kind: str, section: Section, *args: Any) -> Any:
 
 def _load_builtin() -> None:
     # Importing the packages runs their @register decorators.
-    import qfc.allocation  # noqa: F401
-    import qfc.controllers  # noqa: F401
-    import qfc.observers  # noqa: F401
-    import qfc.trajectory  # noqa: F401
+    import importlib
+
+    for package in ("qfc.allocation", "qfc.controllers", "qfc.observers", "qfc.trajectory", "qfc.diagnosers"):
+        try:
+            importlib.import_module(package)
+        except ModuleNotFoundError as exc:
+            if exc.name != package:
+                raise

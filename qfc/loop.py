@@ -119,6 +119,7 @@ class LoopStats:
     def __init__(self, period: float):
         self.period = period
         self.latencies: list[float] = []
+        self.waits: list[float] = []  # from our answer to the next pose: the plant's turnaround
         self.missed = 0
         self.skipped_poses = 0
         self.ticks = 0
@@ -133,9 +134,10 @@ class LoopStats:
         if not self.latencies:
             return "no ticks"
         lat = np.array(self.latencies) * 1e6
+        wait = f" plant_turnaround_us median={np.median(self.waits) * 1e6:.0f}" if self.waits else ""
         return (
             f"ticks={self.ticks} latency_us median={np.median(lat):.0f} p99={np.percentile(lat, 99):.0f} "
-            f"max={lat.max():.0f} missed_deadlines={self.missed} skipped_poses={self.skipped_poses}"
+            f"max={lat.max():.0f}{wait} missed_deadlines={self.missed} skipped_poses={self.skipped_poses}"
         )
 
 
@@ -166,6 +168,7 @@ class Companion:
         self.taps: list[Callable[[TickRecord], None]] = []
         self.last_time_usec: int | None = None
         self.last_answer: mavlink2.MAVLink_message | None = None
+        self.last_sent: float | None = None
         self.armed = False
         self._stop = False
         self.last_heartbeat = 0.0
@@ -201,8 +204,11 @@ class Companion:
         self.armed = True
         fraction = np.minimum(np.maximum(record.rotors.thrust[0] / self.stack.p.T_max, 0.0), 1.0)
         self.last_answer = wire.actuator_message(pose.time_usec, fraction, True, self.lockstep)
+        if self.last_sent is not None:
+            self.stats.waits.append(received - self.last_sent)
         self.endpoint.send(self.last_answer)
-        self.stats.record(time.perf_counter() - received)
+        self.last_sent = time.perf_counter()
+        self.stats.record(self.last_sent - received)
         for tap in self.taps:
             tap(record)
 

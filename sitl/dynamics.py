@@ -56,22 +56,32 @@ class QuadrotorDynamics:
         d_xi: np.ndarray,
         d_eta: np.ndarray,
     ) -> np.ndarray:
+        """ds/dt at state ``s`` (N, 16) with the inputs held."""
+        return self._derivative(s, thrust_cmd, *self._step_constants(gamma, d_xi, d_eta))
+
+    def _step_constants(self, gamma: np.ndarray, d_xi: np.ndarray, d_eta: np.ndarray):
+        """What stays fixed over a step: the faulty mixer scaled by 1/m and J (N, 4, 4), and the constant
+        accelerations -G + d_xi and d_eta."""
+        scale = np.concatenate([[1.0 / self.p.mass], self._Jinv])
+        mixer = (1.0 - gamma)[:, :, None] * (self.M_T * scale)[None, :, :]
+        return mixer, d_xi - self._gravity, d_eta
+
+    def _derivative(self, s, thrust_cmd, mixer, acc_const, ang_const):
         ds = np.empty_like(s)
         thrust = s[:, ROTORS]
-        wrench = ((1.0 - gamma) * thrust) @ self.M_T
+        wrench = np.einsum("ni,nij->nj", thrust, mixer)  # (u_z/m, J tau)
         xi2 = s[:, XI2]
         eta2 = s[:, ETA2]
-        acc = g_xi(s[:, ETA1]) * (wrench[:, 0:1] / self.p.mass) - self._gravity - self._Lxi * xi2 + d_xi
         ds[:, XI1] = xi2
-        ds[:, XI2] = acc
+        ds[:, XI2] = g_xi(s[:, ETA1]) * wrench[:, 0:1] + acc_const - self._Lxi * xi2
         ds[:, ETA1] = eta2
-        ds[:, ETA2] = self._Jinv * wrench[:, 1:4] + self._Xi * w_eta(eta2) - self._Leta * eta2 + d_eta
+        ds[:, ETA2] = wrench[:, 1:4] + self._Xi * w_eta(eta2) - self._Leta * eta2 + ang_const
         if self.rotor_bandwidth is None:
             ds[:, ROTORS] = 0.0
         else:
             ds[:, ROTORS] = self.rotor_bandwidth * (thrust_cmd - thrust)
         if self.ground:
-            held = (s[:, 2] <= 0.0) & (acc[:, 2] <= 0.0)
+            held = (s[:, 2] <= 0.0) & (ds[:, 5] <= 0.0)
             if held.any():
                 ds[held, 0:12] = 0.0
         return ds
@@ -95,12 +105,13 @@ class QuadrotorDynamics:
         if self.rotor_bandwidth is None:
             s[:, ROTORS] = thrust_cmd
         h = dt / self.substeps
-        f = self.derivative
+        f = self._derivative
+        const = self._step_constants(gamma, d_xi, d_eta)
         for _ in range(self.substeps):
-            k1 = f(s, thrust_cmd, gamma, d_xi, d_eta)
-            k2 = f(s + 0.5 * h * k1, thrust_cmd, gamma, d_xi, d_eta)
-            k3 = f(s + 0.5 * h * k2, thrust_cmd, gamma, d_xi, d_eta)
-            k4 = f(s + h * k3, thrust_cmd, gamma, d_xi, d_eta)
+            k1 = f(s, thrust_cmd, *const)
+            k2 = f(s + 0.5 * h * k1, thrust_cmd, *const)
+            k3 = f(s + 0.5 * h * k2, thrust_cmd, *const)
+            k4 = f(s + h * k3, thrust_cmd, *const)
             s = s + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
             if self.ground:
                 below = s[:, 2] < 0.0

@@ -87,18 +87,19 @@ def build_parser() -> argparse.ArgumentParser:
         "Talk to a running plant over MAVLink. `loe` sets a partial loss of effectiveness (PARAM_SET), "
         "`off` fails a whole rotor (MAV_CMD_INJECT_FAILURE), `clear` removes every fault. Prints what the "
         "plant acknowledged; exits 1 if it refused, 2 if nothing answered."))
-    p.add_argument("--plant", type=_address, default=("127.0.0.1", DEFAULT_PORT),
-                   help=f"plant address HOST:PORT (default 127.0.0.1:{DEFAULT_PORT})")
-    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for each answer (default 2)")
+    link = argparse.ArgumentParser(add_help=False)
+    link.add_argument("--plant", type=_address, default=("127.0.0.1", DEFAULT_PORT),
+                      help=f"plant address HOST:PORT (default 127.0.0.1:{DEFAULT_PORT})")
+    link.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for each answer (default 2)")
     isub = p.add_subparsers(dest="fault", required=True, metavar="FAULT")
-    q = isub.add_parser("loe", help="partial loss of effectiveness of one rotor")
+    q = isub.add_parser("loe", help="partial loss of effectiveness of one rotor", parents=[link])
     q.add_argument("--rotor", type=int, required=True, choices=(1, 2, 3, 4))
     q.add_argument("--value", type=float, required=True, help="gamma in [0, 1] (0.2 = 20 %% loss)")
     q.add_argument("--at", type=float, help="start at this sim time in s (default: now)")
     q.add_argument("--until", type=float, help="end at this sim time in s (default: never)")
-    q = isub.add_parser("off", help="complete failure of one rotor")
+    q = isub.add_parser("off", help="complete failure of one rotor", parents=[link])
     q.add_argument("--rotor", type=int, required=True, choices=(1, 2, 3, 4))
-    q = isub.add_parser("clear", help="clear faults (all rotors, or --rotor N)")
+    q = isub.add_parser("clear", help="clear faults (all rotors, or --rotor N)", parents=[link])
     q.add_argument("--rotor", type=int, choices=(1, 2, 3, 4))
 
     sub.add_parser("modules", help="list the module names configs can choose")

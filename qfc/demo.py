@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import time
 from pathlib import Path
 
@@ -24,11 +25,17 @@ def run_demo(scenario: str, realtime: bool = False, duration: float | None = Non
     plant_args = common + (["--seed", str(seed)] if seed is not None else [])
     mode = "real time" if realtime else "lockstep"
     print(f"qfc demo: {scn.name} ({scn.description}), {mode}; logs in {out}", flush=True)
+    def on_term(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, on_term)  # SIGTERM stops the children too, as Ctrl-C does
     try:
         plant, fly, wall = fly_pair(plant_args, common, log)
     except KeyboardInterrupt:
         print("\nqfc demo: interrupted; plant and companion stopped", flush=True)
         return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     if plant.proc.returncode != 0 or fly.proc.returncode != 0:
         print(f"qfc demo: plant exited {plant.proc.returncode}, companion {fly.proc.returncode}")
         return 1

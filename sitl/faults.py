@@ -36,11 +36,11 @@ class FaultSchedule:
         if rotor not in (1, 2, 3, 4):
             return f"rotor must be 1..4, got {rotor}"
         if not np.isfinite(value) or not 0.0 <= value <= 1.0:
-            return f"loss of effectiveness must be in [0, 1], got {value}"
+            return f"LOE must be in [0, 1], got {value:g}"
         if not np.isfinite(at) or at < 0:
-            return f"start time must be >= 0 s, got {at}"
+            return f"start must be >= 0 s, got {at:g}"
         if until is not None and (not np.isfinite(until) or until <= at):
-            return f"end time must be after the start ({at} s), got {until}"
+            return f"end must be after start {at:g} s, got {until:g}"
         return None
 
     def schedule(self, rotor: int, value: float, at: float, until: float | None) -> None:

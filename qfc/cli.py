@@ -147,6 +147,8 @@ def build_stack(scenario: str | None, config: str | None, trajectory: str | None
     if trajectory:
         overrides = {**overrides, "trajectory": {"type": trajectory}}
     cfg, source = companion_config(name, overrides)
+    if scenario:  # a bad key may come from either file: name both, as plant_config does
+        source = f"{source} + {scn.source}"
     vehicle = load_vehicle(cfg.get("vehicle", {}).get("name", "qball2"))
     return FlightStack(cfg, source, vehicle), duration
 

@@ -82,6 +82,7 @@ class FlightStack:
         self.diagnoser = (registry.build("diagnoser", root.sub("diagnoser"), params, n_vehicles, dt)
                           if "diagnoser" in config else None)
         self.modules = {k: root.sub(k).string("type") for k in MODULE_SECTIONS + OPTIONAL_SECTIONS if k in config}
+        self.config, self.source = config, source  # as loaded (telemetry's status queryable reports them)
         self._MT = mixer_matrix(params).T
         self.applied = Wrench(np.full(n_vehicles, 0.0), np.zeros((n_vehicles, 3)))
         self.last_t: float | None = None
@@ -166,6 +167,8 @@ class Companion:
         self.unwrap = YawUnwrapper(1)
         self.stats = LoopStats(stack.dt_nominal)
         self.taps: list[Callable[[TickRecord], None]] = []
+        # Callables that get every other message the plant sends (STATUSTEXT, HEARTBEAT...); must not block.
+        self.message_taps: list[Callable[[mavlink2.MAVLink_message], None]] = []
         self.last_time_usec: int | None = None
         self.last_answer: mavlink2.MAVLink_message | None = None
         self.last_sent: float | None = None
@@ -230,6 +233,11 @@ class Companion:
                     self.hello()
                 msgs = self.endpoint.poll(0.05 if not started else 0.5)
                 self.heartbeat()
+                if self.message_taps:
+                    for m, _ in msgs:
+                        if m.get_type() != "ATT_POS_MOCAP":
+                            for message_tap in self.message_taps:
+                                message_tap(m)
                 poses = [(m, time.perf_counter()) for m, _ in msgs if m.get_type() == "ATT_POS_MOCAP"]
                 if poses:
                     started = True

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import signal
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -70,6 +71,8 @@ class PlantServer:
         self.stale = 0
         self.steps = 0
         self._stop = False
+        # Called with the Plant after each step (telemetry publishes the truth from it); must not block.
+        self.after_step: Callable[[Plant], None] | None = None
 
     # ---------------------------------------------------------------- messages
     def say(self, text: str, severity: int = mavlink2.MAV_SEVERITY_INFO, addr=None) -> None:
@@ -229,6 +232,8 @@ class PlantServer:
         self.log.append(self.plant.truth_row())
         self.plant.step(self.command)
         self.steps += 1
+        if self.after_step is not None:
+            self.after_step(self.plant)
 
     def wait_for_peer(self) -> None:
         deadline = time.monotonic() + self.idle_timeout

@@ -69,6 +69,7 @@ class PlantServer:
         self.last_heartbeat = 0.0
         self.staged = {i: {"AT": 0.0, "END": -1.0, "VAL": 0.0} for i in range(1, 5)}
         self.stale = 0
+        self.last_command_usec = 0  # time stamp of the newest command applied
         self.steps = 0
         self._stop = False
         # Called with the Plant after each step (telemetry publishes the truth from it); must not block.
@@ -189,6 +190,10 @@ class PlantServer:
                 if self.lockstep and answer_time is not None and cmd.time_usec != answer_time:
                     self.stale += 1
                     continue
+                if cmd.time_usec < self.last_command_usec:  # older than a command already applied
+                    self.endpoint.counters["time_backwards"] += 1
+                    continue
+                self.last_command_usec = cmd.time_usec
                 self.armed = cmd.armed
                 self.command = cmd.thrust_fraction[None, :] * self.cfg.vehicle.T_max if cmd.armed else 0 * self.command
                 self.last_command_wall = time.monotonic()

@@ -5,6 +5,9 @@
     qfc demo     plant + companion as two processes, then the RMS table from the truth log
     qfc inject   inject or clear rotor faults in a running plant
     qfc modules  list the module names a config can choose
+    qfc monitor  live dashboard of a vehicle's zenoh telemetry
+    qfc record   record the telemetry into an MCAP file;  qfc plot  PNG figures from a recording
+    qfc router   a zenoh router for ground stations on other machines
 """
 
 from __future__ import annotations
@@ -35,6 +38,8 @@ def _add_scenario(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from qfc.telemetry.options import add_ground_verbs, add_telemetry_options
+
     parser = argparse.ArgumentParser(
         prog="qfc",
         description="Fault-tolerant flight-controller companion and SITL plant for the Quanser QBall2. "
@@ -59,6 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true", help="step on the wall clock instead of lockstep")
     p.add_argument("--idle-timeout", type=float, default=30.0,
                    help="give up after this many seconds without a companion (default 30)")
+    add_telemetry_options(p, "plant")
 
     p = sub.add_parser("fly", help="run the companion loop", description=(
         "Run the flight-controller companion: pose in -> FT-SMO -> position PID -> attitude law -> "
@@ -73,6 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true", help="real-time mode (the plant steps on the wall clock)")
     p.add_argument("--idle-timeout", type=float, default=5.0,
                    help="stop after this many seconds without a pose (default 5)")
+    add_telemetry_options(p, "companion")
 
     p = sub.add_parser("demo", help="fly a scenario with plant and companion as two processes", description=(
         "Start `qfc sitl` and `qfc fly` as two processes on UDP loopback, fly the scenario (default: helix "
@@ -103,6 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--rotor", type=int, choices=(1, 2, 3, 4))
 
     sub.add_parser("modules", help="list the module names configs can choose")
+    add_ground_verbs(sub)
     return parser
 
 
@@ -128,7 +136,13 @@ def cmd_sitl(args) -> int:
     log = args.log or Path("runs") / f"truth-{time.strftime('%Y%m%d-%H%M%S')}.csv"
     server = PlantServer(cfg, args.port, log, lockstep=not args.realtime, host=args.host,
                          idle_timeout=args.idle_timeout)
-    return server.run()
+    from qfc.telemetry.options import attach_plant_telemetry, close_all
+
+    closers = attach_plant_telemetry(args, server)
+    try:
+        return server.run()
+    finally:
+        close_all(closers)
 
 
 def build_stack(scenario: str | None, config: str | None, trajectory: str | None):
@@ -159,7 +173,13 @@ def cmd_fly(args) -> int:
     stack, duration = build_stack(args.scenario, args.config, args.trajectory)
     companion = Companion(stack, args.plant, lockstep=not args.realtime, bind=("127.0.0.1", args.port),
                           duration=args.duration or duration, idle_timeout=args.idle_timeout)
-    return companion.run()
+    from qfc.telemetry.options import attach_companion_telemetry, close_all
+
+    closers = attach_companion_telemetry(args, stack, companion)
+    try:
+        return companion.run()
+    finally:
+        close_all(closers)
 
 
 def cmd_demo(args) -> int:
@@ -185,7 +205,8 @@ def cmd_modules(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    handler = {"sitl": cmd_sitl, "fly": cmd_fly, "demo": cmd_demo, "inject": cmd_inject,
+    ground = getattr(args, "ground_handler", None)  # monitor, record, plot, router: qfc/telemetry/options.py
+    handler = ground or {"sitl": cmd_sitl, "fly": cmd_fly, "demo": cmd_demo, "inject": cmd_inject,
                "modules": cmd_modules}[args.verb]
     try:
         return handler(args)

@@ -10,6 +10,9 @@
 with e_xi = xi1 - xi1_hat and e_eta = eta1 - eta1_hat (measured minus estimated). The model terms use the
 estimated velocities (the true ones are not measured) and the wrench the loop commanded on the previous
 tick. xi3_hat and eta3_hat identify the disturbances d_xi, d_eta (7). Gains: see qfc.observers.hosm.
+
+Discretization (config key ``discretization``): ``"euler"`` (explicit) or ``"implicit"`` (backward Euler with
+the set-valued sign, chattering-free; qfc.observers.hosm). tools/observer_discretization.py compares them.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import numpy as np
 from qfc.config import Section
 from qfc.messages import Measurement, StateEstimate, Wrench
 from qfc.model import QBall2Params, g_xi, w_eta
-from qfc.observers.hosm import LEVANT_RECURSIVE, SecondOrderDifferentiator, levant_gains
+from qfc.observers.hosm import DISCRETIZATIONS, LEVANT_RECURSIVE, SecondOrderDifferentiator, levant_gains
 from qfc.registry import register
 
 
@@ -32,6 +35,7 @@ class FTSMO:
         lipschitz_xi: float = 10.0,
         lipschitz_eta: float = 10.0,
         recursive: tuple[float, float, float] = LEVANT_RECURSIVE,
+        discretization: str = "euler",
     ):
         self.p = params
         self.gains_xi = levant_gains(lipschitz_xi, recursive)
@@ -40,7 +44,7 @@ class FTSMO:
         # have the same form, so a single step serves both.
         gains = np.concatenate([np.tile(self.gains_xi[:, None], (1, 3)), np.tile(self.gains_eta[:, None], (1, 3))],
                                axis=1)
-        self.hosm = SecondOrderDifferentiator(n_vehicles, 6, gains)
+        self.hosm = SecondOrderDifferentiator(n_vehicles, 6, gains, discretization)
         self._gravity = np.array([0.0, 0.0, params.g])
         self._damping = np.concatenate([params.Lambda_xi, params.Lambda_eta])
         self._y = np.zeros((n_vehicles, 6))
@@ -48,11 +52,12 @@ class FTSMO:
 
     @classmethod
     def from_config(cls, s: Section, params: QBall2Params, n: int, dt: float) -> FTSMO:
-        s.check_known({"type", "delta", "delta_xi", "delta_eta", "recursive_coefficients"})
+        s.check_known({"type", "delta", "delta_xi", "delta_eta", "recursive_coefficients", "discretization"})
         delta = s.number("delta", 10.0, lo=0.0, lo_open=True)
         rec = s.vector("recursive_coefficients", 3, LEVANT_RECURSIVE, lo=0.0)
         return cls(params, n, s.number("delta_xi", delta, lo=0.0, lo_open=True),
-                   s.number("delta_eta", delta, lo=0.0, lo_open=True), tuple(rec))
+                   s.number("delta_eta", delta, lo=0.0, lo_open=True), tuple(rec),
+                   s.string("discretization", "euler", choices=DISCRETIZATIONS))
 
     def step(self, meas: Measurement, wrench: Wrench, dt: float) -> StateEstimate:
         p = self.p

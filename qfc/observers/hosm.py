@@ -17,7 +17,26 @@ since the recursive form's |z1 - v0|^(1/2) equals lambda2^(1/2) L^(1/6) |e|^(1/3
 experiment (Ch. 3.8) prints 6.463 = 3 * 10^(1/3), 4.743 = 1.5 * 10^(1/2) and 11 = 1.1 * 10: the recursive
 coefficients (3, 1.5, 1.1) with L = 10 (SPEC section 3), which in this form give k = (6.463, 12.06, 11).
 
-Discretization: explicit Euler with the newest measurement, z(k) = z(k-1) + h f(z(k-1), y(k), u(k-1)).
+Discretizations (``discretization=``):
+
+- ``"euler"`` (default): explicit Euler with the newest measurement, z(k) = z(k-1) + h f(z(k-1), y(k), u(k-1)).
+  At h = 2 ms the sign term makes z3 (and through it z2) chatter with amplitude ~ h k3 even on exact data.
+- ``"implicit"``: implicit (backward) Euler with the set-valued sign, in the manner of Acary and Brogliato
+  (2010) for sliding-mode systems and of Mojallizadeh, Brogliato and Acary (2021) for Levant's differentiator:
+
+      z1(k) = z1(k-1) + h (z2(k) + k1 [e(k)]^(2/3))
+      z2(k) = z2(k-1) + h (u + z3(k) + k2 [e(k)]^(1/3))
+      z3(k) = z3(k-1) + h k3 Sgn(e(k)),      e(k) = y(k) - z1(k),  Sgn(0) = [-1, 1].
+
+  Eliminating z2(k), z3(k) leaves one scalar generalized equation per channel in s = e(k):
+
+      w = s + h k1 [s]^(2/3) + h^2 k2 [s]^(1/3) + h^3 k3 Sgn(s),
+      w = y(k) - z1(k-1) - h z2(k-1) - h^2 (u + z3(k-1))
+
+  whose right-hand side is maximal monotone, so it has exactly one solution: s = 0 with
+  Sgn(s) = w / (h^3 k3) when |w| <= h^3 k3 (the discrete sliding mode: no numerical chattering),
+  otherwise s = sign(w) r^3 with r > 0 the single positive root of r^3 + h k1 r^2 + h^2 k2 r = |w| - h^3 k3
+  (Newton's method from the right, monotone for this convex cubic). The model input u is taken explicitly.
 """
 
 from __future__ import annotations
@@ -25,6 +44,7 @@ from __future__ import annotations
 import numpy as np
 
 LEVANT_RECURSIVE = (3.0, 1.5, 1.1)  # lambda2, lambda1, lambda0 (thesis Ch. 3.8)
+DISCRETIZATIONS = ("euler", "implicit")
 
 
 def spow(x: np.ndarray, p: float) -> np.ndarray:
@@ -44,7 +64,10 @@ def levant_gains(lipschitz: float, recursive: tuple[float, float, float] = LEVAN
 class SecondOrderDifferentiator:
     """Differentiator state for N vehicles and m channels: z1, z2, z3 each (N, m)."""
 
-    def __init__(self, n_vehicles: int, channels: int, gains: np.ndarray):
+    def __init__(self, n_vehicles: int, channels: int, gains: np.ndarray, discretization: str = "euler"):
+        if discretization not in DISCRETIZATIONS:
+            raise ValueError(f"discretization must be one of {', '.join(DISCRETIZATIONS)}, got {discretization!r}")
+        self.discretization = discretization
         gains = np.asarray(gains, dtype=float)
         if gains.shape == (3,):
             gains = np.tile(gains[:, None], (1, channels))
@@ -67,6 +90,9 @@ class SecondOrderDifferentiator:
         if not self.initialized:
             self.reset(y)
             return
+        if self.discretization == "implicit":
+            self._step_implicit(y, u, dt)
+            return
         e = y - self.z1
         abs_e = np.abs(e)
         sign_e = np.sign(e)
@@ -75,3 +101,39 @@ class SecondOrderDifferentiator:
         z2 = self.z2 + dt * (u + self.z3 + self.k2 * sign_e * cbrt)
         self.z3 = self.z3 + dt * (self.k3 * sign_e)
         self.z1, self.z2 = z1, z2
+
+    def _step_implicit(self, y: np.ndarray, u: np.ndarray | float, h: float) -> None:
+        """Backward Euler with the set-valued sign (see the module docstring)."""
+        k1, k2, k3 = self.k1, self.k2, self.k3
+        w = y - self.z1 - h * self.z2 - h * h * (u + self.z3)
+        jump = h**3 * k3
+        c = np.abs(w) - jump
+        sliding = c <= 0.0
+        r = solve_positive_cubic(h * k1, h * h * k2, np.maximum(c, 0.0))
+        sign_w = np.sign(w)
+        sgn = np.where(sliding, w / np.where(jump > 0.0, jump, 1.0), sign_w)  # the selection of Sgn(s)
+        s13 = np.where(sliding, 0.0, sign_w * r)  # [s]^(1/3)
+        self.z3 = self.z3 + h * k3 * sgn
+        self.z2 = self.z2 + h * (u + self.z3 + k2 * s13)
+        self.z1 = y - s13**3
+
+
+def solve_positive_cubic(a: np.ndarray | float, b: np.ndarray | float, c: np.ndarray, iterations: int = 60,
+                         rtol: float = 1e-12) -> np.ndarray:
+    """The root r >= 0 of r^3 + a r^2 + b r = c for a, b >= 0, c >= 0 (elementwise).
+
+    f(r) = r^3 + a r^2 + b r - c is increasing and convex on r >= 0 with f(0) = -c <= 0, and f(c^(1/3)) >= 0,
+    so Newton's method started at r = c^(1/3) decreases monotonically to the root.
+    """
+    c = np.asarray(c, dtype=float)
+    a = np.broadcast_to(np.asarray(a, dtype=float), c.shape)
+    b = np.broadcast_to(np.asarray(b, dtype=float), c.shape)
+    r = np.cbrt(c)
+    for _ in range(iterations):
+        f = ((r + a) * r + b) * r - c
+        df = (3.0 * r + 2.0 * a) * r + b
+        step = np.where(df > 0.0, f / np.where(df > 0.0, df, 1.0), 0.0)
+        r = np.maximum(r - step, 0.0)
+        if np.all(np.abs(step) <= rtol * np.maximum(r, 1e-300)):
+            break
+    return r

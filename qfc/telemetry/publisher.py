@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from qfc.telemetry import keys
+from qfc.telemetry.mode import current_mode
 from qfc.telemetry.queue import BackgroundQueue
 from qfc.telemetry.session import SessionSettings, TelemetryConfig, open_session
 
@@ -199,13 +200,8 @@ class CompanionTelemetry:
             self.health_seq += 1
 
     def _current_mode(self, t: float) -> tuple[str, str, float | None]:
-        sup = getattr(self.stack, "supervisor", None)
-        if sup is not None and hasattr(sup, "mode"):
-            return (str(sup.mode), str(getattr(sup, "reason", "")), t)
-        armed = self.companion.armed if self.companion is not None else True
-        if armed:
-            return ("nominal", "armed: answering poses (no supervisor)", t)
-        return ("disarmed", "waiting for the first pose", t)
+        mode, reason = current_mode(self.stack, self.companion)
+        return (mode, reason, t)
 
     # ------------------------------------------------------------------ worker thread
     def _thresholds(self) -> list[list[float]] | None:

@@ -2,8 +2,8 @@
 
 ``put`` is the only call the control loop makes: a lock-protected append (the lock is only ever held for an
 append or a swap, never while the sink runs). When the queue is full the oldest item is dropped and counted.
-The worker wakes every ``poll_s`` seconds, takes everything queued and hands it to ``sink`` as one batch; an
-exception in the sink is counted and printed once, never raised into the loop.
+The worker wakes every ``poll_s`` seconds (and calls ``on_wake``), takes everything queued and hands it to
+``sink`` as one batch; an exception in the sink is counted and printed once, never raised into the loop.
 """
 
 from __future__ import annotations
@@ -17,10 +17,11 @@ from typing import Any
 
 class BackgroundQueue:
     def __init__(self, sink: Callable[[list[Any]], None], maxlen: int = 4096, poll_s: float = 0.002,
-                 name: str = "qfc-telemetry"):
+                 name: str = "qfc-telemetry", on_wake: Callable[[], None] | None = None):
         if maxlen < 1:
             raise ValueError("maxlen must be >= 1")
         self.sink = sink
+        self.on_wake = on_wake  # called on the worker thread at every wake-up, items or not (timers, polling)
         self.maxlen = maxlen
         self.poll_s = poll_s
         self._items: deque[Any] = deque()
@@ -67,7 +68,14 @@ class BackgroundQueue:
             batch = self._take()
             if batch:
                 self._deliver(batch)
-            else:
+            if self.on_wake is not None:
+                try:
+                    self.on_wake()
+                except Exception as exc:
+                    self.sink_errors += 1
+                    if self.sink_errors == 1:
+                        print(f"[telemetry] {self._thread.name}: {exc!r}", file=sys.stderr, flush=True)
+            if not batch:
                 self._stop.wait(self.poll_s)
 
     def close(self, timeout: float = 2.0) -> None:

@@ -31,6 +31,11 @@ def position_from_ned(position_ned: np.ndarray) -> np.ndarray:
     return position_ned * _FLIP
 
 
+def euler_to_ned(eta1: np.ndarray) -> np.ndarray:
+    """Thesis Z-Y-X Euler angles (or their rates), (N, 3) -> NED/FRD ones (phi, -theta, -psi) (GCS view)."""
+    return eta1 * _FLIP
+
+
 def euler_to_quaternion_ned(eta1: np.ndarray) -> np.ndarray:
     """Thesis Euler angles (phi, theta, psi), (N, 3) -> wire quaternion (w, x, y, z) of FRD in NED, (N, 4)."""
     half = 0.5 * (eta1 * _FLIP)

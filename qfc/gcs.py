@@ -1,0 +1,163 @@
+"""The companion's MAVLink ground-station view on its own UDP port (``qfc fly --gcs-port N``).
+
+MAVProxy (``--master=udpout:127.0.0.1:N``), QGroundControl or a pymavlink client talks to it: the view
+sends to every address that has sent it a datagram, and to the fixed ``targets`` (e.g. QGC's 14550).
+It sends, as system 1 / component AUTOPILOT1, a quad-rotor:
+
+- HEARTBEAT (1 Hz): base_mode armed + custom-mode flags, custom_mode = qfc.telemetry.mode.MODE_NUMBERS,
+  system_status ACTIVE (CRITICAL while a rotor alarm is up, STANDBY when disarmed);
+- SYS_STATUS (1 Hz): load = loop latency median / deadline (per mille), drop_rate_comm and errors_comm from
+  the wire counters, errors_count1 = missed deadlines, errors_count2 = telemetry drops; no battery;
+- ATTITUDE and LOCAL_POSITION_NED (``rate_hz``, sim time): the measured pose in NED/FRD, rates and velocity
+  from the observer's estimate (Euler-angle rates, close to body rates near hover);
+- STATUSTEXT on every mode change, on each rotor alarm raised or cleared and on detection by the fault
+  diagnoser (when there is one), and relayed from the plant (fault injection), prefixed ``plant:``.
+
+Everything is packed and sent on a background thread (qfc.telemetry.queue): the loop's tap only copies a few
+numbers on due ticks.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from qfc.telemetry.mode import MODE_NUMBERS, current_mode
+from qfc.telemetry.queue import BackgroundQueue
+from qfc.wire import frames
+from qfc.wire import mavlink as wire
+from qfc.wire.mavlink import mavlink2
+
+GCS_VIEW_COMPID = mavlink2.MAV_COMP_ID_AUTOPILOT1
+STATUSTEXT_LEN = 50
+
+
+class GcsView:
+    def __init__(self, stack, port: int, host: str = "127.0.0.1", targets: list[tuple[str, int]] | None = None,
+                 companion=None, rate_hz: float = 20.0, vehicle_index: int = 0, queue_length: int = 1024):
+        self.stack = stack
+        self.companion = companion
+        self.vehicle_index = vehicle_index
+        self.rate_hz = rate_hz
+        self.endpoint = wire.Endpoint((host, port), wire.COMPANION_SYSID, GCS_VIEW_COMPID)
+        self.address = self.endpoint.address
+        self.targets = list(targets or [])
+        self.clients: dict[tuple[str, int], float] = {}  # address -> wall time last heard
+        self.sent = {"HEARTBEAT": 0, "SYS_STATUS": 0, "ATTITUDE": 0, "LOCAL_POSITION_NED": 0, "STATUSTEXT": 0}
+        self._last = -1
+        self._mode = ("disarmed", "waiting for the first pose")
+        self._alarms: tuple[bool, ...] = (False,) * 4
+        self._detected = False
+        self._t_ms = 0
+        self._next_second = 0.0
+        self.queue = BackgroundQueue(self._send, queue_length, poll_s=0.01, name="qfc-gcs", on_wake=self._timers)
+        if companion is not None:
+            companion.taps.append(self)
+            companion.message_taps.append(self.on_plant_message)
+
+    # ------------------------------------------------------------------ loop thread
+    def __call__(self, record) -> None:
+        t = record.measurement.t
+        n = int(t * self.rate_hz + 1e-6)
+        if n <= self._last:
+            return
+        self._last = n
+        i = self.vehicle_index
+        m, e = record.measurement, record.estimate
+        self.queue.put(("pose", t, m.position[i].tolist(), m.eta1[i].tolist(), e.eta2[i].tolist(),
+                        e.xi2[i].tolist()))
+        mode = current_mode(self.stack, self.companion)
+        if mode != self._mode:
+            self._mode = mode
+            self.queue.put(("text", mavlink2.MAV_SEVERITY_NOTICE, f"mode {mode[0]}: {mode[1]}"))
+        d = record.diagnosis
+        if d is not None:
+            alarms = tuple(bool(a) for a in d.alarms[i])
+            for rotor, (was, now) in enumerate(zip(self._alarms, alarms, strict=True), start=1):
+                if now != was:
+                    loe = float(d.loe_estimate[i, rotor - 1])
+                    self.queue.put(("text", mavlink2.MAV_SEVERITY_CRITICAL if now else mavlink2.MAV_SEVERITY_INFO,
+                                    f"rotor {rotor} alarm {'RAISED' if now else 'cleared'} LOE~{loe:.2f}"))
+            self._alarms = alarms
+            detected = bool(d.detected[i])
+            if detected != self._detected:
+                self._detected = detected
+                self.queue.put(("text", mavlink2.MAV_SEVERITY_WARNING if detected else mavlink2.MAV_SEVERITY_INFO,
+                                f"fault {'detected' if detected else 'no longer detected'} t={t:.2f}s"))
+
+    def on_plant_message(self, msg) -> None:
+        """Companion.message_taps: relay the plant's STATUSTEXT (fault injection, refusals)."""
+        if msg.get_type() == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+            self.queue.put(("text", int(msg.severity), "plant: " + text.rstrip("\x00")))
+
+    # ------------------------------------------------------------------ worker thread
+    def _destinations(self) -> list[tuple[str, int]]:
+        return [*self.targets, *(a for a in self.clients if a not in self.targets)]
+
+    def _emit(self, msg) -> None:
+        for addr in self._destinations():
+            self.endpoint.send(msg, addr)
+        self.sent[msg.get_type()] += 1
+
+    def _send(self, batch: list[tuple]) -> None:
+        latest_pose = None
+        for item in batch:
+            if item[0] == "pose":
+                latest_pose = item
+            else:
+                self._emit(mavlink2.MAVLink_statustext_message(item[1], item[2][:STATUSTEXT_LEN].encode()))
+        if latest_pose is not None:  # a late batch sends only its newest pose
+            _, t, position, eta1, rates, velocity = latest_pose
+            self._t_ms = int(round(t * 1e3))
+            att = frames.euler_to_ned(np.array([eta1]))[0]
+            att[2] = float(np.angle(np.exp(1j * att[2])))  # yaw in (-pi, pi]
+            w = frames.euler_to_ned(np.array([rates]))[0]
+            p = frames.position_to_ned(np.array([position]))[0]
+            v = frames.position_to_ned(np.array([velocity]))[0]
+            self._emit(mavlink2.MAVLink_attitude_message(self._t_ms, *map(float, att), *map(float, w)))
+            self._emit(mavlink2.MAVLink_local_position_ned_message(self._t_ms, *map(float, p), *map(float, v)))
+
+    def _timers(self) -> None:
+        for msg, addr in self.endpoint.poll(0.0):
+            self.clients[addr] = time.monotonic()
+            del msg
+        now = time.monotonic()
+        if now < self._next_second:
+            return
+        self._next_second = now + 1.0
+        for addr, heard in list(self.clients.items()):
+            if now - heard > 10.0 and addr not in self.targets:
+                del self.clients[addr]  # a GCS that went quiet
+        mode, _ = self._mode
+        armed = self.companion.armed if self.companion is not None else True
+        base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (wire.ARMED_FLAG if armed else 0)
+        status = (mavlink2.MAV_STATE_CRITICAL if any(self._alarms) else
+                  mavlink2.MAV_STATE_ACTIVE if armed else mavlink2.MAV_STATE_STANDBY)
+        self._emit(mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_GENERIC,
+                                                      base, MODE_NUMBERS.get(mode, 255), status, 3))
+        load, drop_rate, errors, missed = 0, 0, 0, 0
+        c = self.companion
+        if c is not None:
+            lat = c.stats.latencies[-200:]
+            if lat:
+                load = int(min(1000, 1000 * float(np.median(lat)) / c.stats.period))
+            counters = c.endpoint.counters
+            errors = min(65535, counters.dropped())
+            drop_rate = int(min(10000, 10000 * counters.dropped() / max(1, counters["received"])))
+            missed = min(65535, c.stats.missed)
+        self._emit(mavlink2.MAVLink_sys_status_message(0, 0, 0, load, 65535, -1, -1, drop_rate, errors, missed,
+                                                       min(65535, self.queue.dropped), 0, 0))
+
+    def close(self) -> None:
+        if self.companion is not None:
+            for taps, fn in ((self.companion.taps, self), (self.companion.message_taps, self.on_plant_message)):
+                if fn in taps:
+                    taps.remove(fn)
+        self.queue.close()
+        self.endpoint.close()
+
+    def summary(self) -> str:
+        return (f"GCS view {self.address[0]}:{self.address[1]} clients={len(self._destinations())} "
+                + " ".join(f"{k}={v}" for k, v in self.sent.items()) + f" dropped={self.queue.dropped}")

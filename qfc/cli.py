@@ -109,6 +109,36 @@ def build_parser() -> argparse.ArgumentParser:
     q = isub.add_parser("clear", help="clear faults (all rotors, or --rotor N)", parents=[link])
     q.add_argument("--rotor", type=int, choices=(1, 2, 3, 4))
 
+    p = sub.add_parser("calibrate", help="measure the fault diagnoser's disturbance bounds", description=(
+        "Fly N fault-free seeded flights of a scenario (in-process, pose through the wire codec) with the "
+        "diagnoser's residual generator, and write the disturbance bounds (41) and D (40) = (1 + margin) x "
+        "the extremes of the test function mu(chi3) into a bounds file (default: the one the scenario's "
+        "[diagnoser] bounds names, under configs/diagnoser/)."))
+    p.add_argument("scenario", metavar="SCENARIO", help="fault-free scenario with a [diagnoser] table")
+    p.add_argument("--flights", type=int, default=10, help="number of fault-free flights (default 10)")
+    p.add_argument("--seed0", type=int, default=1001,
+                   help="first seed (default 1001: apart from the evaluation seeds 1, 2, ...)")
+    p.add_argument("--margin", type=float, default=0.5,
+                   help="bounds = (1 + margin) x observed extremes (default 0.5)")
+    p.add_argument("--out", type=Path, help="bounds file to write")
+    p.add_argument("--duration", type=float, help="flight length in s (default: the scenario's)")
+    p.add_argument("--jobs", type=int, default=1, help="flights in parallel (default 1)")
+
+    p = sub.add_parser("report", help="evaluation reports (sub-commands)", description=(
+        "Fly scenarios and print evaluation tables. `fd`: fault diagnosis against the plant's truth."))
+    rsub = p.add_subparsers(dest="report", required=True, metavar="REPORT")
+    q = rsub.add_parser("fd", help="fault diagnosis: detection, isolation, identification", description=(
+        "Fly SCENARIO for n seeds with the diagnoser and print: detection and isolation delay after each "
+        "fault onset, alarm on/off times per rotor against the truth, false alarms, the RMS index (48) of "
+        "gamma - gamma_hat with its mean percentage error (Table 7); save Figs 13-18 as PNG."))
+    q.add_argument("scenario", metavar="SCENARIO", help="scenario with a [diagnoser] table")
+    q.add_argument("--seeds", type=int, default=5, help="number of seeded flights (default 5)")
+    q.add_argument("--seed0", type=int, default=1, help="first seed (default 1)")
+    q.add_argument("--duration", type=float, help="flight length in s (default: the scenario's)")
+    q.add_argument("--jobs", type=int, default=1, help="flights in parallel (default 1)")
+    q.add_argument("--out", type=Path, help="folder for the PNG figures (default runs/fd-<scenario>-<time>)")
+    q.add_argument("--no-plots", action="store_true", help="print the tables only")
+
     sub.add_parser("modules", help="list the module names configs can choose")
     add_ground_verbs(sub)
     return parser
@@ -195,6 +225,21 @@ def cmd_inject(args) -> int:
     return run_inject(args)
 
 
+def cmd_calibrate(args) -> int:
+    from qfc.diagnosers.campaign import calibrate
+
+    return calibrate(args.scenario, args.flights, args.seed0, args.margin, args.out, args.jobs, args.duration)
+
+
+def cmd_report(args) -> int:
+    if args.report == "fd":
+        from qfc.diagnosers.report import report_fd
+
+        return report_fd(args.scenario, list(range(args.seed0, args.seed0 + args.seeds)), args.duration,
+                         args.jobs, None if args.no_plots else args.out or True)
+    raise SystemExit(f"qfc report: unknown report {args.report!r}")
+
+
 def cmd_modules(args) -> int:
     from qfc import registry
 
@@ -207,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     ground = getattr(args, "ground_handler", None)  # monitor, record, plot, router: qfc/telemetry/options.py
     handler = ground or {"sitl": cmd_sitl, "fly": cmd_fly, "demo": cmd_demo, "inject": cmd_inject,
-               "modules": cmd_modules}[args.verb]
+               "modules": cmd_modules, "calibrate": cmd_calibrate, "report": cmd_report}[args.verb]
     try:
         return handler(args)
     except ConfigError as exc:

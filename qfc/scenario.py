@@ -17,6 +17,7 @@ from qfc.config import ConfigError, Section, load_toml, resolve
 PLANT_TABLES = ("plant", "mocap", "disturbances", "gusts", "faults")
 COMPANION_TABLES = (
     "trajectory", "observer", "position_controller", "attitude_controller", "allocation", "actuators",
+    "diagnoser",
 )
 
 

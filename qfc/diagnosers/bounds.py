@@ -1,0 +1,112 @@
+"""Calibrated disturbance bounds (41) and D (40): the file ``qfc calibrate`` writes and the diagnoser reads.
+
+A bounds file (configs/diagnoser/NAME.toml) holds the observed extremes of the test function mu(chi3) over
+fault-free flights, the margin, the bounds (41) = (1 + margin) * observed extremes (each widened away from
+zero, with zero always inside [lower, upper]) and D_n = max(|lower_n|, |upper_n|). It also records the
+observer and test-function settings it was measured with: bounds are only valid for those settings.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from qfc.config import CONFIG_DIR, ConfigError, Section, load_toml, resolve
+from qfc.diagnosers.isolation import DisturbanceBounds
+from qfc.diagnosers.reduced_ftsmo import CHANNELS
+
+# Settings that change the residuals or the test function: a bounds file is valid only for the same values.
+SETTINGS = ("delta", "recursive_coefficients", "window", "start_time")
+
+
+def widen(observed_lower: np.ndarray, observed_upper: np.ndarray, margin: float) -> DisturbanceBounds:
+    """Bounds (41) from observed extremes: (1 + margin) times each extreme, zero kept inside."""
+    lower = (1.0 + margin) * np.minimum(observed_lower, 0.0)
+    upper = (1.0 + margin) * np.maximum(observed_upper, 0.0)
+    return DisturbanceBounds(lower, upper)
+
+
+@dataclass
+class Calibration:
+    bounds: DisturbanceBounds
+    observed_lower: np.ndarray
+    observed_upper: np.ndarray
+    margin: float
+    settings: dict[str, Any]
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    def to_toml(self) -> str:
+        def vec(v: np.ndarray) -> str:
+            return "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
+
+        prov = self.provenance
+        lines = [
+            "# Disturbance bounds (41) and D (40) of the fault diagnoser, written by `qfc calibrate`.",
+            f"# Command: {prov.get('command', '')}",
+            f"# Channels: {', '.join(CHANNELS)} (residual units: m/s^2 for z, rad/s^2 for the angles).",
+            f"# bounds = (1 + margin) * observed extremes of mu(chi3), margin = {self.margin:g}",
+            f"# ({self.margin * 100:.0f} % beyond the largest excursion seen in fault-free flight).",
+            "", "[calibration]",
+            f'scenario = "{prov.get("scenario", "")}"',
+            f"flights = {prov.get('flights', 0)}",
+            f"seeds = [{', '.join(str(s) for s in prov.get('seeds', []))}]",
+            f"duration = {prov.get('duration', 0.0):g}",
+            f'date = "{prov.get("date", "")}"',
+            f"margin = {self.margin:g}",
+            "", "[settings]  # the diagnoser refuses these bounds if its own settings differ",
+        ]
+        for key in SETTINGS:
+            value = self.settings[key]
+            lines.append(f"{key} = {vec(np.asarray(value)) if isinstance(value, list | tuple) else f'{value:g}'}")
+        lines += ["", "[observed]  # extremes of mu(chi3) over all calibration flights, t >= start_time",
+                  f"lower = {vec(self.observed_lower)}", f"upper = {vec(self.observed_upper)}",
+                  "", "[bounds]", f"lower = {vec(self.bounds.lower)}  # (41) d_lower",
+                  f"upper = {vec(self.bounds.upper)}  # (41) d_upper",
+                  f"D = {vec(self.bounds.D)}  # (40) D3..D6 = max(|lower|, |upper|)", ""]
+        return "\n".join(lines)
+
+
+def bounds_path(name: str) -> Path:
+    return resolve(name, "diagnoser")
+
+
+def load_calibration(name: str, where: str) -> Calibration:
+    """Read a bounds file; a missing or broken one is a ConfigError saying how to make it."""
+    how = (f"run `qfc calibrate SCENARIO --out {CONFIG_DIR.name}/diagnoser/{Path(name).stem}.toml` "
+           "(fault-free flights of the scenario)")
+    if not name:
+        raise ConfigError(f"{where} bounds: missing: the diagnoser needs calibrated disturbance bounds (41); {how}")
+    path = bounds_path(name)
+    if not path.exists():
+        raise ConfigError(f"{where} bounds: no bounds file {path}; {how}")
+    data = load_toml(path)
+    src = str(path)
+    b = Section(data.get("bounds"), src, ("bounds",))
+    o = Section(data.get("observed"), src, ("observed",))
+    c = Section(data.get("calibration"), src, ("calibration",))
+    s = Section(data.get("settings"), src, ("settings",))
+    lower = np.array(b.vector("lower", 4))
+    upper = np.array(b.vector("upper", 4))
+    if np.any(lower > 0) or np.any(upper < 0):
+        raise ConfigError(f"{src} [bounds]: lower must be <= 0 <= upper per channel")
+    settings: dict[str, Any] = {}
+    for key in SETTINGS:
+        if key == "recursive_coefficients":
+            settings[key] = s.vector(key, 3)
+        else:
+            settings[key] = s.number(key)
+    return Calibration(DisturbanceBounds(lower, upper), np.array(o.vector("lower", 4)),
+                       np.array(o.vector("upper", 4)), c.number("margin"), settings,
+                       {"scenario": c.string("scenario", ""), "source": src})
+
+
+def check_settings(cal: Calibration, settings: dict[str, Any], where: str) -> None:
+    for key in SETTINGS:
+        mine, theirs = np.asarray(settings[key], float), np.asarray(cal.settings[key], float)
+        if mine.shape != theirs.shape or not np.allclose(mine, theirs):
+            raise ConfigError(f"{where} {key}: {settings[key]} differs from the {cal.settings[key]} that the bounds "
+                              f"in {cal.provenance.get('source')} were calibrated with; recalibrate "
+                              "(`qfc calibrate`) or use the same setting")

@@ -1,0 +1,119 @@
+"""The rotor fault diagnoser of Ch. 3 as loop modules (kind "diagnoser").
+
+``reduced_ftsmo`` (:class:`FaultDiagnoser`), every tick:
+  1. residuals chi3 (38) from the reduced FT-SMO (37) fed with the expected rotor thrusts T;
+  2. test function mu(chi3), the moving average over ``window`` s (Ch. 3.8);
+  3. detection (40), disturbance approximations sigma (42), rho and lambda (43), isolation by
+     Algorithms 1 and 2; the detection flag and each alarm A_i change only after their condition has held
+     ``persistence`` samples (Ch. 3.8: 100 samples, 0.2 s);
+  4. identification (45) f_hat = A M^-1 zeta^-1 (sigma - mu(chi3)) with the persistent alarms A, and the LOE
+     estimate gamma_hat_i = f_hat_i / T_i (Ch. 3.7) with T_i averaged over the same window as the residuals
+     (so both refer to the same interval), clipped to [0, 1]; where T_i < ``min_thrust`` the last estimate is
+     held (f/T is meaningless near T = 0).
+Before ``start_time`` (take-off from the floor, observer convergence) nothing is raised.
+
+``residuals`` (:class:`ResidualMonitor`): steps 1-2 only, with no bounds; ``qfc calibrate`` flies it to
+measure the bounds (41).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from qfc.config import Section
+from qfc.diagnosers import isolation as iso
+from qfc.diagnosers.bounds import Calibration, check_settings, load_calibration
+from qfc.diagnosers.reduced_ftsmo import ReducedFTSMO
+from qfc.diagnosers.testfunction import MovingAverage, Persistence
+from qfc.messages import Diagnosis, Measurement, StateEstimate
+from qfc.model import QBall2Params
+from qfc.observers.hosm import LEVANT_RECURSIVE
+from qfc.registry import register
+
+KEYS = {"type", "bounds", "delta", "recursive_coefficients", "window", "persistence", "start_time", "min_thrust"}
+
+
+def read_settings(s: Section) -> dict[str, Any]:
+    s.check_known(KEYS)
+    return {
+        "delta": s.number("delta", 10.0, lo=0.0, lo_open=True),
+        "recursive_coefficients": s.vector("recursive_coefficients", 3, LEVANT_RECURSIVE, lo=0.0),
+        "window": s.number("window", 1.0, lo=0.0, lo_open=True),
+        "start_time": s.number("start_time", 5.0, lo=0.0),
+        "persistence": s.integer("persistence", 100, lo=1),
+        "min_thrust": s.number("min_thrust", 0.2, lo=0.0, lo_open=True),
+    }
+
+
+class ResidualMonitor:
+    """Residuals (38) and their test function, no decisions."""
+
+    def __init__(self, params: QBall2Params, n_vehicles: int, dt: float, settings: dict[str, Any]):
+        self.p = params
+        self.n = n_vehicles
+        self.settings = settings
+        self.observer = ReducedFTSMO(params, n_vehicles, settings["delta"], tuple(settings["recursive_coefficients"]))
+        window = max(1, int(round(settings["window"] / dt)))
+        self.residual_average = MovingAverage(n_vehicles, 4, window)
+        self.thrust_average = MovingAverage(n_vehicles, 4, window)
+        self.start_time = settings["start_time"]
+
+    @classmethod
+    def from_config(cls, s: Section, params: QBall2Params, n: int, dt: float) -> ResidualMonitor:
+        return cls(params, n, dt, read_settings(s))
+
+    def residuals(self, meas: Measurement, thrust: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        chi3 = self.observer.step(meas.position, meas.eta1, thrust, dt).copy()
+        self.thrust_average.step(thrust)
+        return chi3, self.residual_average.step(chi3).copy()
+
+    def step(self, meas: Measurement, est: StateEstimate, expected_thrust: np.ndarray, dt: float) -> Diagnosis:
+        chi3, mu = self.residuals(meas, expected_thrust, dt)
+        n = self.n
+        return Diagnosis(chi3, mu, np.zeros(n, dtype=bool), np.zeros((n, 4), dtype=bool), np.zeros((n, 4)),
+                         np.zeros((n, 4)))
+
+
+register("diagnoser", "residuals")(ResidualMonitor)
+
+
+@register("diagnoser", "reduced_ftsmo")
+class FaultDiagnoser(ResidualMonitor):
+    """Detection, isolation and identification of rotor LOEs (Ch. 3) on calibrated bounds."""
+
+    def __init__(self, params: QBall2Params, n_vehicles: int, dt: float, settings: dict[str, Any],
+                 calibration: Calibration):
+        super().__init__(params, n_vehicles, dt, settings)
+        self.calibration = calibration
+        self.bounds = calibration.bounds
+        self.D = calibration.bounds.D
+        self.detection = Persistence(n_vehicles, 1, settings["persistence"])
+        self.alarms = Persistence(n_vehicles, 4, settings["persistence"])
+        self.min_thrust = settings["min_thrust"]
+        self.loe_estimate = np.zeros((n_vehicles, 4))
+
+    @classmethod
+    def from_config(cls, s: Section, params: QBall2Params, n: int, dt: float) -> FaultDiagnoser:
+        settings = read_settings(s)
+        calibration = load_calibration(s.string("bounds", ""), s.where)
+        check_settings(calibration, settings, s.where)
+        return cls(params, n, dt, settings, calibration)
+
+    def step(self, meas: Measurement, est: StateEstimate, expected_thrust: np.ndarray, dt: float) -> Diagnosis:
+        chi3, mu = self.residuals(meas, expected_thrust, dt)
+        active = meas.t >= self.start_time
+        cc = np.cos(meas.eta1[:, 0]) * np.cos(meas.eta1[:, 1])
+        sig = iso.sigma(mu, self.bounds)
+        rho, lam = iso.rho_lambda(mu, sig, self.D, cc, self.p)
+        detected_now = iso.detect(mu, self.D) & active
+        alarms_now = iso.isolate(mu, self.D, rho, lam) & detected_now[:, None]
+        detected = self.detection.step(detected_now[:, None])[:, 0].copy()
+        alarms = self.alarms.step(alarms_now).copy()
+        f_hat = iso.identify(alarms, mu, sig, cc, self.p)
+        thrust = self.thrust_average.value
+        ok = thrust > self.min_thrust
+        ratio = np.clip(f_hat / np.where(ok, thrust, 1.0), 0.0, 1.0)
+        self.loe_estimate = np.where(alarms, np.where(ok, ratio, self.loe_estimate), 0.0)
+        return Diagnosis(chi3, mu, detected, alarms, f_hat, self.loe_estimate.copy())

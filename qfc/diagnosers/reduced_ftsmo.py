@@ -1,0 +1,68 @@
+"""Reduced finite-time sliding-mode observer, FT-SMO (37), on chi1 = (z, phi, theta, psi).
+
+    chi1_hat' = chi2_hat + K1 [e_chi]^(2/3)                                          (37a)
+    chi2_hat' = zeta(chi1) M T + theta(chi2_hat) + chi3_hat + K2 [e_chi]^(1/3)        (37b)
+    chi3_hat' = K3 [e_chi]^0                                                          (37c)
+
+with e_chi = chi1 - chi1_hat, zeta(chi1) = diag(c_phi c_theta / m, 1/Jx, 1/Jy, 1/Jz), M the mixer (2) and
+theta(chi2) = (-a_z z' - g, Xi w_eta(eta2) - Lambda_eta eta2) of (36b). T is the thrust the rotors are
+expected to deliver for the commands sent (the companion's rotor model output), so that a loss of
+effectiveness f = Gamma T shows up in the third state, the residual vector (38):
+
+    chi3_hat = Phi = d - zeta(chi1) M f                                               (38)
+
+whose components are (76): chi_z = d_z - (c_phi c_theta / m) sum f; chi_phi = d_phi + (L/Jx)(f4 - f3);
+chi_theta = d_theta + (L/Jy)(f2 - f1); chi_psi = d_psi + (K_tau/Jz)(f3 + f4 - f1 - f2).
+
+Gains: the non-recursive form of qfc.observers.hosm (Levant's recursive coefficients (3, 1.5, 1.1) with the
+Lipschitz bound delta-bar = 10 give the thesis's 6.463 / 4.743 / 11 in recursive form, k = (6.463, 12.06, 11)
+here). Discretization: that of SecondOrderDifferentiator (explicit Euler with the newest measurement).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from qfc.model import QBall2Params, mixer_matrix, w_eta
+from qfc.observers.hosm import LEVANT_RECURSIVE, SecondOrderDifferentiator, levant_gains
+
+CHANNELS = ("z", "phi", "theta", "psi")
+
+
+def zeta_diagonal(p: QBall2Params, eta1: np.ndarray) -> np.ndarray:
+    """Diagonal of zeta(chi1) = diag(c_phi c_theta / m, 1/Jx, 1/Jy, 1/Jz) of (36b), (N, 4)."""
+    out = np.empty((eta1.shape[0], 4))
+    out[:, 0] = np.cos(eta1[:, 0]) * np.cos(eta1[:, 1]) / p.mass
+    out[:, 1:] = p.J_inv
+    return out
+
+
+class ReducedFTSMO:
+    """FT-SMO (37) for N vehicles; ``residuals`` is chi3_hat (38), (N, 4) in (z, phi, theta, psi) order."""
+
+    def __init__(self, params: QBall2Params, n_vehicles: int = 1, lipschitz: float = 10.0,
+                 recursive: tuple[float, float, float] = LEVANT_RECURSIVE):
+        self.p = params
+        self.gains = levant_gains(lipschitz, recursive)
+        self.hosm = SecondOrderDifferentiator(n_vehicles, 4, self.gains)
+        self._MT = mixer_matrix(params).T
+        self._damping = np.concatenate([[params.az], params.Lambda_eta])
+        self._chi1 = np.zeros((n_vehicles, 4))
+
+    def step(self, position: np.ndarray, eta1: np.ndarray, thrust: np.ndarray, dt: float) -> np.ndarray:
+        """One step with the measured pose ((N, 3) position, (N, 3) Euler angles) and rotor thrusts (N, 4)."""
+        p = self.p
+        chi1 = self._chi1
+        chi1[:, 0] = position[:, 2]
+        chi1[:, 1:] = eta1
+        chi2 = self.hosm.z2
+        u = zeta_diagonal(p, eta1) * (thrust @ self._MT)  # zeta(chi1) M T
+        u[:, 0] -= p.g
+        u[:, 1:] += p.Xi * w_eta(chi2[:, 1:])
+        u -= self._damping * chi2  # theta(chi2_hat)
+        self.hosm.step(chi1, u, dt)
+        return self.hosm.z3
+
+    @property
+    def residuals(self) -> np.ndarray:
+        return self.hosm.z3

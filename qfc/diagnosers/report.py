@@ -1,0 +1,217 @@
+"""``qfc report fd SCENARIO``: the diagnoser scored against the plant's truth over seeded flights.
+
+Per fault onset: detection delay (the flag (40) rising, if it was down) and isolation delay (A_i rising);
+per fault end: the delay of A_i falling. Alarm on/off times per rotor against the truth windows, false
+alarms (A_i rising while gamma_i = 0), dropouts (A_i falling while gamma_i > 0), false detections. The RMS
+index (48) of e_i = gamma_i - gamma_hat_i with DeltaT = 1 s, averaged sample-wise over the seeds as (20),
+its min and mean over the rotor's fault window and the mean percentage error mean(e_RMS) / gamma_i
+(Table 7 prints 0.018 / 0.2 = 9 % and 0.021 / 0.3 = 7 %). Saves Figs 13-18 as PNG.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from qfc.diagnosers.bounds import load_calibration
+from qfc.diagnosers.campaign import Flight, diagnoser_settings, fly_seeds
+from qfc.diagnosers.isolation import identification_matrix
+from qfc.diagnosers.reduced_ftsmo import CHANNELS
+from qfc.metrics import rms_index
+from qfc.model import mixer_matrix
+from qfc.scenario import load_scenario
+from sitl.plant import load_vehicle
+
+
+def windows(t: np.ndarray, active: np.ndarray) -> list[tuple[float, float | None]]:
+    """[start, end) intervals where ``active`` holds; end None if it still holds at the last sample."""
+    edges = np.diff(np.concatenate([[0], active.astype(np.int8), [0]]))
+    starts = np.flatnonzero(edges == 1)
+    ends = np.flatnonzero(edges == -1)
+    return [(float(t[s]), float(t[e]) if e < len(t) else None) for s, e in zip(starts, ends, strict=True)]
+
+
+def first_after(t: np.ndarray, flag: np.ndarray, t0: float, value: bool = True) -> float | None:
+    idx = np.flatnonzero((t >= t0) & (flag == value))
+    return float(t[idx[0]]) if idx.size else None
+
+
+def rising(t: np.ndarray, flag: np.ndarray) -> np.ndarray:
+    return t[1:][(~flag[:-1]) & flag[1:]]
+
+
+def falling(t: np.ndarray, flag: np.ndarray) -> np.ndarray:
+    return t[1:][flag[:-1] & (~flag[1:])]
+
+
+def score_flight(f: Flight) -> dict:
+    """Events of one flight: onsets with delays, ends with delays, false alarms, dropouts."""
+    t = f.t
+    onsets, ends = [], []
+    false_alarms, dropouts = [], []
+    for i in range(4):
+        faulty = f.gamma[:, i] > 0
+        for start, end in windows(t, faulty):
+            k0 = np.searchsorted(t, start)
+            det_was_on = bool(f.detected[k0 - 1]) if k0 > 0 else False
+            t_det = None if det_was_on else first_after(t, f.detected, start)
+            t_iso = first_after(t, f.alarms[:, i], start)
+            if end is not None and t_iso is not None and t_iso >= end:
+                t_iso = None
+            onsets.append({"rotor": i + 1, "at": start, "gamma": float(f.gamma[k0, i]),
+                           "detect": None if t_det is None else t_det - start, "detect_was_on": det_was_on,
+                           "isolate": None if t_iso is None else t_iso - start})
+            if end is not None:
+                t_off = first_after(t, f.alarms[:, i], end, value=False)
+                ends.append({"rotor": i + 1, "at": end, "off": None if t_off is None else t_off - end})
+        on_edges = rising(t, f.alarms[:, i])
+        k_on = np.searchsorted(t, on_edges)
+        false_alarms += [(i + 1, float(x)) for x, k in zip(on_edges, k_on, strict=True) if not faulty[k]]
+        off_edges = falling(t, f.alarms[:, i])
+        k_off = np.searchsorted(t, off_edges)
+        dropouts += [(i + 1, float(x)) for x, k in zip(off_edges, k_off, strict=True) if faulty[k]]
+    healthy = np.all(f.gamma == 0, axis=1)
+    det_edges = rising(t, f.detected)
+    false_det = [float(x) for x in det_edges if healthy[np.searchsorted(t, x)]]
+    return {"onsets": onsets, "ends": ends, "false_alarms": false_alarms, "dropouts": dropouts,
+            "false_detections": false_det,
+            "alarm_windows": [windows(t, f.alarms[:, i]) for i in range(4)],
+            "truth_windows": [windows(t, f.gamma[:, i] > 0) for i in range(4)]}
+
+
+def _s(x: float | None, fmt: str = "{:.3f}") -> str:
+    return "-" if x is None else fmt.format(x)
+
+
+def _windows_text(ws: list[tuple[float, float | None]]) -> str:
+    return " ".join(f"[{a:.2f},{'end' if b is None else f'{b:.2f}'})" for a, b in ws) or "none"
+
+
+def detectability(f: Flight, D: np.ndarray) -> list[dict]:
+    """(39) for each fault window: ||f|| against 2 ||M^-1 zeta^-1 D||, and max_n |zeta M f|_n / D_n."""
+    p = load_vehicle()
+    M = mixer_matrix(p)
+    out = []
+    for i in range(4):
+        for start, end in windows(f.t, f.gamma[:, i] > 0):
+            m = (f.t >= start) & (f.t < (end if end is not None else np.inf))
+            T = np.stack([f.truth[f"T_cmd{j}"][: len(f.t)][m] for j in range(1, 5)], axis=1)
+            fault = f.gamma[m] * T
+            cc = np.cos(f.truth["phi"][: len(f.t)][m]) * np.cos(f.truth["theta"][: len(f.t)][m])
+            bound = 2.0 * np.linalg.norm(np.einsum("nij,j->ni", identification_matrix(p, cc), D), axis=1)
+            zeta = np.stack([cc / p.mass] + [np.full_like(cc, j) for j in p.J_inv], axis=1)
+            effect = np.abs(zeta * (fault @ M.T)) / D
+            out.append({"rotor": i + 1, "at": start, "f": float(np.mean(np.linalg.norm(fault, axis=1))),
+                        "bound39": float(np.mean(bound)), "ratio": float(np.mean(effect.max(axis=1)))})
+    return out
+
+
+def report_fd(scenario: str, seeds: list[int], duration: float | None = None, jobs: int = 1,
+              out: Path | bool | None = True) -> int:
+    scn = load_scenario(scenario)
+    settings, bounds_name = diagnoser_settings(scenario)
+    cal = load_calibration(bounds_name, f"{scn.source} [diagnoser]")
+    D = cal.bounds.D
+    print(f"qfc report fd: {scn.name} ({scn.description})\n  {len(seeds)} seeds {seeds[0]}..{seeds[-1]}, "
+          f"{duration or scn.duration:g} s, profile {scn.profile}; bounds {cal.provenance['source']} "
+          f"(margin {cal.margin:g}); window {settings['window']:g} s, persistence {settings['persistence']} "
+          f"samples, start {settings['start_time']:g} s", flush=True)
+    flights = fly_seeds(scenario, seeds, None, jobs, duration)
+    scores = [score_flight(f) for f in flights]
+
+    print("\nFault onsets: delay after onset (s) of the detection flag (40) rising ('on' = already up) and of "
+          "the rotor's alarm A_i")
+    print(f"{'seed':>6}{'rotor':>6}{'onset':>8}{'gamma':>7}{'detect':>9}{'isolate':>9}")
+    iso_delays: dict[tuple[int, float], list[float | None]] = {}
+    for f, sc in zip(flights, scores, strict=True):
+        for o in sc["onsets"]:
+            det = "on" if o["detect_was_on"] else _s(o["detect"])
+            print(f"{f.seed:>6}{o['rotor']:>6}{o['at']:>8.2f}{o['gamma']:>7.2f}{det:>9}{_s(o['isolate']):>9}")
+            iso_delays.setdefault((o["rotor"], o["at"]), []).append(o["isolate"])
+    ends: dict[tuple[int, float], list[float | None]] = {}
+    if any(sc["ends"] for sc in scores):
+        print("\nFault ends: delay (s) of A_i falling after the fault ends")
+        print(f"{'seed':>6}{'rotor':>6}{'end':>8}{'A_i off':>9}")
+        for f, sc in zip(flights, scores, strict=True):
+            for e in sc["ends"]:
+                print(f"{f.seed:>6}{e['rotor']:>6}{e['at']:>8.2f}{_s(e['off']):>9}")
+                ends.setdefault((e["rotor"], e["at"]), []).append(e["off"])
+
+    print("\nAlarm windows per rotor [on, off) against the truth")
+    for f, sc in zip(flights, scores, strict=True):
+        for i in range(4):
+            if sc["alarm_windows"][i] or sc["truth_windows"][i]:
+                print(f"  seed {f.seed:>4} rotor {i + 1}: truth {_windows_text(sc['truth_windows'][i]):<28} "
+                      f"alarm {_windows_text(sc['alarm_windows'][i])}")
+    n_false = sum(len(sc["false_alarms"]) for sc in scores)
+    n_drop = sum(len(sc["dropouts"]) for sc in scores)
+    n_fdet = sum(len(sc["false_detections"]) for sc in scores)
+    print(f"\nFalse alarms (A_i rising while gamma_i = 0): {n_false} over {len(flights)} flights"
+          + (": " + ", ".join(f"seed {f.seed} rotor {r} at {x:.2f} s" for f, sc in zip(flights, scores, strict=True)
+                              for r, x in sc["false_alarms"]) if n_false else ""))
+    print(f"Dropouts (A_i falling while gamma_i > 0): {n_drop}"
+          + (": " + ", ".join(f"seed {f.seed} rotor {r} at {x:.2f} s" for f, sc in zip(flights, scores, strict=True)
+                              for r, x in sc["dropouts"]) if n_drop else ""))
+    print(f"False detections (flag (40) rising with every gamma_i = 0): {n_fdet}")
+
+    det = detectability(flights[0], D)
+    if det:
+        print(f"\nDetectability (39) (seed {flights[0].seed}, means over each fault window): ||f|| vs "
+              "2||M^-1 zeta^-1 D||, and max_n |(zeta M f)_n| / D_n (> 1: the fault alone leaves the bounds)")
+        for d in det:
+            print(f"  rotor {d['rotor']} from {d['at']:.2f} s: ||f|| = {d['f']:.3f} N, (39) bound {d['bound39']:.3f} N "
+                  f"({'holds' if d['f'] > d['bound39'] else 'fails'}); channel ratio {d['ratio']:.2f}")
+
+    table = identification_table(flights)
+    if table:
+        print("\nIdentification: RMS index (48) of gamma_i - gamma_hat_i, DeltaT = 1 s, averaged over seeds "
+              "(20); over each fault window")
+        print(f"{'LOE':<8}{'window':>16}{'gamma':>7}{'Mean-eRMS':>11}{'Mean-e%':>9}{'min-eRMS':>10}"
+              f"{'seed means':>30}")
+        for row in table:
+            seeds_txt = " ".join(f"{x:.3f}" for x in row["per_seed"])
+            print(f"{'gamma' + str(row['rotor']):<8}{row['window']:>16}{row['gamma']:>7.2f}{row['mean']:>11.4f}"
+                  f"{row['percent']:>8.1f}%{row['min']:>10.4f}  {seeds_txt}")
+
+    # Summary against the acceptance of the thesis experiment.
+    print("\nSummary")
+    for (rotor, at), ds in sorted(iso_delays.items(), key=lambda x: x[0][1]):
+        ok = [d for d in ds if d is not None]
+        print(f"  onset rotor {rotor} at {at:.2f} s: isolated in {len(ok)}/{len(ds)} flights"
+              + (f", delay mean {np.mean(ok):.3f} s, max {np.max(ok):.3f} s" if ok else ""))
+    for (rotor, at), ds in sorted(ends.items(), key=lambda x: x[0][1]):
+        ok = [d for d in ds if d is not None]
+        print(f"  end rotor {rotor} at {at:.2f} s: alarm off in {len(ok)}/{len(ds)} flights"
+              + (f", delay mean {np.mean(ok):.3f} s, max {np.max(ok):.3f} s" if ok else ""))
+    print(f"  false alarms {n_false}, dropouts {n_drop}, false detections {n_fdet}; "
+          f"wall {sum(f.wall for f in flights):.0f} s for {len(flights)} flights")
+
+    if out:
+        folder = out if isinstance(out, Path) else Path("runs") / f"fd-{scn.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+        from qfc.diagnosers.figures import save_figures
+
+        paths = save_figures(flights, cal, folder, scn.name)
+        print(f"\nfigures: {', '.join(str(p) for p in paths)}")
+    return 0
+
+
+def identification_table(flights: list[Flight]) -> list[dict]:
+    t = flights[0].t
+    n = min(len(f.t) for f in flights)
+    rows = []
+    for i in range(4):
+        for start, end in windows(t[:n], flights[0].gamma[:n, i] > 0):
+            m = (t[:n] >= start) & (t[:n] < (end if end is not None else np.inf))
+            e_rms = np.array([rms_index(f.t[:n], f.gamma[:n, i] - f.loe_estimate[:n, i], 1.0) for f in flights])
+            mean_curve = e_rms.mean(axis=0)[m]
+            gamma = float(np.median(flights[0].gamma[:n, i][m]))
+            rows.append({"rotor": i + 1, "window": f"[{start:.0f},{'end' if end is None else f'{end:.0f}'})",
+                         "gamma": gamma, "mean": float(mean_curve.mean()), "min": float(mean_curve.min()),
+                         "percent": 100.0 * float(mean_curve.mean()) / gamma,
+                         "per_seed": [float(e[m].mean()) for e in e_rms]})
+    return rows
+
+
+__all__ = ["report_fd", "score_flight", "windows", "CHANNELS"]

@@ -205,7 +205,9 @@ class CompanionTelemetry:
 
     # ------------------------------------------------------------------ worker thread
     def _thresholds(self) -> list[list[float]] | None:
-        th = getattr(getattr(self.stack, "diagnoser", None), "thresholds", None)
+        # The detection threshold of (40): the diagnoser's ``thresholds``, else its ``D`` (qfc/diagnosers).
+        diagnoser = getattr(self.stack, "diagnoser", None)
+        th = getattr(diagnoser, "thresholds", getattr(diagnoser, "D", None))
         if th is None:
             return None
         try:

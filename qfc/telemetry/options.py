@@ -73,7 +73,7 @@ def attach_companion_telemetry(args, stack, companion) -> list[Callable[[], None
 
             cfg, settings = settings_from(args, "companion")
             tele = CompanionTelemetry(stack, cfg, settings, companion=companion)
-            closers.append(tele.close)
+            closers.append(lambda: (tele.close(), print(f"[fly] {tele.summary()}", flush=True)))
             print(f"[fly] telemetry on zenoh ({settings.mode}, listen={settings.listen}, "
                   f"connect={settings.connect}) under qfc/{cfg.vehicle}/", flush=True)
         if args.gcs_port is not None:
@@ -98,7 +98,7 @@ def attach_plant_telemetry(args, server) -> list[Callable[[], None]]:
     server.after_step = tele.after_step
     print(f"[sitl] telemetry on zenoh ({settings.mode}, listen={settings.listen}, connect={settings.connect}) "
           f"under qfc/{cfg.vehicle}/truth", flush=True)
-    return [tele.close]
+    return [lambda: (tele.close(), print(f"[sitl] {tele.summary()}", flush=True))]
 
 
 def close_all(closers: list[Callable[[], None]]) -> None:
@@ -116,7 +116,7 @@ def add_ground_verbs(sub) -> None:
         "Subscribe to qfc/<vehicle>/** on zenoh and show position and reference, attitude, thrust bars, "
         "residuals against thresholds, rotor alarms and LOE estimates, mode and its reason, loop latency and "
         "missed deadlines; 'VEHICLE LOST' when the companion's liveliness token goes away. Ctrl-C quits."))
-    _zenoh_options(p, listen=False)
+    _zenoh_options(p)
     p.add_argument("--refresh", type=float, default=10.0, help="screen refreshes per second (default 10)")
     p.add_argument("--duration", type=float, help="quit after this many seconds (default: run until Ctrl-C)")
     p.set_defaults(ground_handler=cmd_monitor)
@@ -125,7 +125,7 @@ def add_ground_verbs(sub) -> None:
         "Subscribe to qfc/<vehicle>/** and write every sample into an MCAP file (one JSON-schema channel per "
         "key, readable by Foxglove Studio). Stops on Ctrl-C/SIGTERM, after --duration, or with --until-lost when "
         "the companion's liveliness token goes away; prints per-key counts and sequence gaps."))
-    _zenoh_options(p, listen=False)
+    _zenoh_options(p)
     p.add_argument("out", type=Path, help="MCAP file to write")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--until-lost", action="store_true",

@@ -266,6 +266,12 @@ class CompanionTelemetry:
                 "keys": [*keys.COMPANION_KEYS, *(keys.DIAGNOSER_KEYS if self.diagnoser_name else ())],
                 "counters": {**self.loop_health(), "published": self.sink.published}}
 
+    def summary(self) -> str:
+        q = self.queue.counters()
+        return (f"telemetry: {self.state_seq} state ticks, {self.health_seq} health ticks, {self.mode_seq} mode "
+                f"samples; queued={q['queued']} dropped={q['dropped']} sink_errors={q['sink_errors']} "
+                f"published={self.sink.published}")
+
     def close(self) -> None:
         if self.companion is not None and self in self.companion.taps:
             self.companion.taps.remove(self)
@@ -299,6 +305,11 @@ class PlantTelemetry:
                 sample[name] = row[a:b]
             sample["on_ground"] = bool(row[31])
             self.sink.put(self.key, sample)
+
+    def summary(self) -> str:
+        q = self.queue.counters()
+        return (f"telemetry: {self.seq} truth samples; queued={q['queued']} dropped={q['dropped']} "
+                f"sink_errors={q['sink_errors']} published={self.sink.published}")
 
     def close(self) -> None:
         self.queue.close()

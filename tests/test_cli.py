@@ -1,0 +1,123 @@
+"""The command line: every verb's --help, `qfc demo` to the end and interrupted (SIGINT to it, Ctrl-C to its
+process group, SIGTERM), leaving no child process behind (checked in /proc)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from qfc.cli import build_parser
+from qfc.cli import main as qfc_main
+from qfc.config import resolve
+from tests.support import REPO, alive, pids_with_argument, run_qfc
+
+
+def verb_paths(parser: argparse.ArgumentParser, prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
+    """Every (sub)command of the parser, as argument prefixes: ("sitl",), ("inject", "loe"), ..."""
+    out = []
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                out.append((*prefix, name))
+                out += verb_paths(sub, (*prefix, name))
+    return out
+
+
+VERBS = verb_paths(build_parser())
+
+
+def test_the_issue_verbs_exist():
+    assert {("sitl",), ("fly",), ("demo",), ("inject",), ("inject", "loe"), ("inject", "off"),
+            ("inject", "clear")} <= set(VERBS)
+
+
+@pytest.mark.parametrize("verb", VERBS, ids=[" ".join(v) for v in VERBS])
+def test_each_verb_has_help(verb, capsys):
+    with pytest.raises(SystemExit) as exc:
+        qfc_main([*verb, "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: qfc {' '.join(verb)}")
+    assert len(out.splitlines()) >= 3
+
+
+def test_qfc_help_from_the_installed_command():
+    exe = shutil.which("qfc")
+    args = [exe, "--help"] if exe else [sys.executable, "-m", "qfc", "--help"]
+    result = subprocess.run(args, capture_output=True, text=True, timeout=30, cwd=REPO)
+    assert result.returncode == 0
+    for verb in ("sitl", "fly", "demo", "inject"):
+        assert verb in result.stdout
+
+
+def test_qfc_without_a_verb_or_with_a_bad_argument_exits_2():
+    assert run_qfc([], timeout=30).returncode == 2
+    result = run_qfc(["inject", "loe", "--rotor", "5", "--value", "0.2"], timeout=30)
+    assert result.returncode == 2 and "--rotor" in result.stderr
+    result = run_qfc(["fly", "--plant", "localhost:notaport"], timeout=30)
+    assert result.returncode == 2 and "HOST:PORT" in result.stderr
+
+
+def private_scenario(tmp_path: Path, duration: float) -> Path:
+    """A copy of the hover scenario under a unique path: it appears in the command line of the demo's
+    children, which is how /proc tells them apart from anyone else's."""
+    text = resolve("hover", "scenarios").read_text().replace("duration = 20.0", f"duration = {duration}")
+    path = tmp_path / f"hover_{os.getpid()}_{time.monotonic_ns()}.toml"
+    path.write_text(text)
+    return path
+
+
+def test_demo_exits_0_prints_the_table_and_leaves_no_child(tmp_path):
+    scenario = private_scenario(tmp_path, 6.0)
+    result = run_qfc(["demo", "--scenario", str(scenario), "--out", str(tmp_path / "demo")], timeout=120)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "RMS index (21)" in result.stdout
+    table = [ln.split() for ln in result.stdout.splitlines() if ln[:2] in ("x ", "y ", "z ")]
+    assert len(table) == 3 and all(float(row[4]) < 0.05 for row in table), result.stdout
+    assert "steps/s" in result.stdout
+    assert (tmp_path / "demo" / "truth.csv").stat().st_size > 0
+    assert pids_with_argument(str(scenario)) == []
+
+
+@pytest.mark.parametrize("how", ["sigint", "ctrl-c", "sigterm"])
+def test_interrupted_demo_stops_its_children(tmp_path, how):
+    scenario = private_scenario(tmp_path, 120.0)
+    demo = subprocess.Popen([sys.executable, "-m", "qfc", "demo", "--scenario", str(scenario), "--out",
+                             str(tmp_path / "demo")], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd=REPO, start_new_session=True)
+    children: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while len(children) < 2 and time.monotonic() < deadline:
+            children = [p for p in pids_with_argument(str(scenario)) if p != demo.pid]
+            time.sleep(0.1)
+        assert len(children) == 2, children  # plant and companion
+        time.sleep(1.5)  # flying
+        assert demo.poll() is None and all(alive(p) for p in children)
+        if how == "sigint":
+            os.kill(demo.pid, signal.SIGINT)
+        elif how == "ctrl-c":  # the terminal sends SIGINT to the whole foreground process group
+            os.killpg(demo.pid, signal.SIGINT)
+        else:
+            os.kill(demo.pid, signal.SIGTERM)
+        out, _ = demo.communicate(timeout=30)
+    finally:
+        if demo.poll() is None:
+            os.killpg(demo.pid, signal.SIGKILL)
+            demo.wait()
+        for pid in children:  # never leave anything behind, even when the assertions below fail
+            if alive(pid):
+                os.kill(pid, signal.SIGKILL)
+    assert demo.returncode == 130, out
+    assert "interrupted; plant and companion stopped" in out
+    assert not any(alive(p) for p in children), children
+    assert pids_with_argument(str(scenario)) == []
+    assert (tmp_path / "demo" / "truth.csv").stat().st_size > 0  # the plant closed its log on the way out

@@ -1,0 +1,133 @@
+"""Acceptance: a pymavlink client on the companion's GCS port sees HEARTBEAT, SYS_STATUS, ATTITUDE,
+LOCAL_POSITION_NED, and a STATUSTEXT when a fault is injected into the plant (the companion relays the
+plant's STATUSTEXT about the injection); alarms of a diagnoser give STATUSTEXT too."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import socket
+import time
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from qfc.gcs import GcsView  # noqa: E402
+from qfc.messages import Diagnosis  # noqa: E402
+from qfc.procs import Child  # noqa: E402
+from qfc.sim import simulate  # noqa: E402
+from tests.ground_support import free_port  # noqa: E402
+
+
+class Client:
+    """A GCS as MAVProxy is one: sends its HEARTBEAT to the vehicle's port and collects what comes back."""
+
+    def __init__(self, port: int):
+        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
+        self.msgs: list = []
+        self.last_hb = 0.0
+
+    def pump(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            if time.monotonic() - self.last_hb > 0.5:
+                self.conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID,
+                                             0, 0, 0)
+                self.last_hb = time.monotonic()
+            msg = self.conn.recv_match(blocking=True, timeout=0.05)
+            if msg is not None and msg.get_type() != "BAD_DATA":
+                self.msgs.append(msg)
+
+    def until(self, pred, timeout: float):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            hit = [m for m in self.msgs if pred(m)]
+            if hit:
+                return hit
+            self.pump(0.1)
+        return []
+
+    def of(self, mtype: str) -> list:
+        return [m for m in self.msgs if m.get_type() == mtype]
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+@pytest.fixture
+def client_factory():
+    made: list[Client] = []
+
+    def make(port: int) -> Client:
+        c = Client(port)
+        made.append(c)
+        return c
+
+    yield make
+    for c in made:
+        c.close()
+
+
+def _text(m) -> str:
+    return m.text if isinstance(m.text, str) else m.text.decode(errors="replace")
+
+
+def test_gcs_client_sees_vehicle_and_injected_fault(children, plant, client_factory):
+    gcs_port = free_port(socket.SOCK_DGRAM)
+    _, port = plant("--scenario", "hover", "--realtime", "--duration", "9")
+    fly = Child(["fly", "--scenario", "hover", "--realtime", "--duration", "9", "--plant", f"127.0.0.1:{port}",
+                 "--gcs-port", str(gcs_port)], echo=False)
+    children.append(fly)
+    gcs = client_factory(gcs_port)
+    hb = gcs.until(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1, 20)
+    assert hb, "no HEARTBEAT from the companion's GCS view"
+    assert hb[0].type == mavutil.mavlink.MAV_TYPE_QUADROTOR
+    assert gcs.until(lambda m: m.get_type() == "ATTITUDE", 5)
+    assert gcs.until(lambda m: m.get_type() == "SYS_STATUS", 3)
+    gcs.pump(2.0)  # in the air by now (hover at 0.3 m)
+    pos = gcs.of("LOCAL_POSITION_NED")
+    assert pos and pos[-1].z < -0.1, "LOCAL_POSITION_NED must be NED: z < 0 above the floor"
+    att = gcs.of("ATTITUDE")
+    assert all(abs(m.roll) < 0.5 and abs(m.pitch) < 0.5 for m in att[-20:])
+    assert hb[-1].base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED or \
+        gcs.of("HEARTBEAT")[-1].base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+
+    inject = Child(["inject", "loe", "--rotor", "1", "--value", "0.2", "--plant", f"127.0.0.1:{port}"], echo=False)
+    children.append(inject)
+    assert inject.wait(10) == 0, inject.output
+    texts = gcs.until(lambda m: m.get_type() == "STATUSTEXT" and "rotor 1" in _text(m), 5)
+    assert texts, [_text(m) for m in gcs.of("STATUSTEXT")]
+    assert _text(texts[0]).startswith("plant: rotor 1 LOE 0.200")
+
+
+def test_alarm_and_detection_give_statustext(client_factory):
+    """The GCS view reports each alarm raised/cleared and detection from the diagnosis (stub diagnosis on
+    real tick records)."""
+    records = []
+    _, stack = simulate("hover", duration=0.2, on_tick=lambda rec, plant: records.append(rec))
+    view = GcsView(stack, 0, rate_hz=50.0)
+    try:
+        gcs = client_factory(view.address[1])
+        gcs.until(lambda m: m.get_type() == "HEARTBEAT", 3)  # the view learns the client from its HEARTBEAT
+
+        def with_alarms(rec, alarms):
+            a = np.array([alarms], dtype=bool)
+            d = Diagnosis(np.zeros((1, 4)), np.zeros((1, 4)), a.any(axis=1), a, np.zeros((1, 4)),
+                          np.where(a, 0.25, 0.0))
+            return dataclasses.replace(rec, diagnosis=d)
+
+        for k, rec in enumerate(records):
+            view(with_alarms(rec, [False, 20 <= k < 60, False, False]))
+        texts = gcs.until(lambda m: m.get_type() == "STATUSTEXT" and "cleared" in _text(m), 5)
+        assert texts, [_text(m) for m in gcs.of("STATUSTEXT")]
+        got = [_text(m) for m in gcs.of("STATUSTEXT")]
+        assert "rotor 2 alarm RAISED LOE~0.25" in got and "rotor 2 alarm cleared LOE~0.00" in got
+        assert any(t.startswith("fault detected") for t in got)
+        assert any(t.startswith("mode nominal") for t in got)
+        crit = [m for m in gcs.of("STATUSTEXT") if "RAISED" in _text(m)]
+        assert crit[0].severity == mavutil.mavlink.MAV_SEVERITY_CRITICAL
+    finally:
+        view.close()

@@ -31,6 +31,7 @@ from sitl.plant import Plant, PlantConfig
 from sitl.truthlog import TruthLog
 
 PARAM_REAL32 = mavlink2.MAV_PARAM_TYPE_REAL32
+LOCKSTEP_AHEAD = 2  # poses sent ahead of the one being answered, when the mocap delay allows it
 
 
 class StopFlightError(Exception):
@@ -49,10 +50,13 @@ class PlantServer:
         host: str = "127.0.0.1",
         idle_timeout: float = 30.0,
         verbose: bool = True,
+        strict_lockstep: bool = False,
     ):
         self.cfg = cfg
         self.plant = Plant(cfg)
         self.lockstep = lockstep
+        self.strict_lockstep = strict_lockstep
+        self.pending: dict[int, wire.ActuatorCommand] = {}  # lockstep answers by the pose time they answer
         self.idle_timeout = idle_timeout
         self.verbose = verbose
         self.endpoint = wire.Endpoint(
@@ -177,6 +181,17 @@ class PlantServer:
         else:
             ack(mavlink2.MAV_RESULT_UNSUPPORTED, f"failure type {ftype:g} not supported (off=1, ok=0)")
 
+    def apply(self, cmd: wire.ActuatorCommand) -> None:
+        """Hold ``cmd`` from now on (zero thrust unless armed)."""
+        self.last_command_usec = cmd.time_usec
+        self.armed = cmd.armed
+        self.command = cmd.thrust_fraction[None, :] * self.cfg.vehicle.T_max if cmd.armed else 0 * self.command
+        self.last_command_wall = time.monotonic()
+
+    def stamp(self, k: int) -> int:
+        """time_usec of step k."""
+        return int(round(k * self.cfg.step * 1e6))
+
     def handle(self, msgs, answer_time: int | None = None) -> bool:
         """Process received messages; True if the command answering ``answer_time`` arrived."""
         answered = False
@@ -187,16 +202,21 @@ class PlantServer:
                 if cmd is None:
                     self.endpoint.counters["nonfinite"] += 1
                     continue
-                if self.lockstep and answer_time is not None and cmd.time_usec != answer_time:
-                    self.stale += 1
+                if self.lockstep and answer_time is not None:
+                    # A lockstep answer echoes a pose not yet stepped and is armed: the companion's hello and its
+                    # disarm on the way out carry a pose's time stamp too, but stepping on them made seeded
+                    # flights differ.
+                    if cmd.time_usec < answer_time or cmd.time_usec in self.pending or not cmd.armed:
+                        self.stale += 1  # already stepped, already answered (first answer wins), or a hello
+                        continue
+                    self.pending[cmd.time_usec] = cmd
+                    self.last_command_wall = time.monotonic()
+                    answered = answered or cmd.time_usec == answer_time
                     continue
                 if cmd.time_usec < self.last_command_usec:  # older than a command already applied
                     self.endpoint.counters["time_backwards"] += 1
                     continue
-                self.last_command_usec = cmd.time_usec
-                self.armed = cmd.armed
-                self.command = cmd.thrust_fraction[None, :] * self.cfg.vehicle.T_max if cmd.armed else 0 * self.command
-                self.last_command_wall = time.monotonic()
+                self.apply(cmd)
                 answered = True
             elif mtype == "COMMAND_LONG":
                 self.handle_command(msg, addr)
@@ -227,7 +247,7 @@ class PlantServer:
         """Send the pose of step k (default: the current step); returns its time stamp."""
         k = self.plant.k if k is None else k
         position, eta1 = self.plant.measurement(k)
-        time_usec = int(round(k * self.cfg.step * 1e6))
+        time_usec = self.stamp(k)
         self._last_pose = wire.pose_message(time_usec, position[0], eta1[0])
         self.endpoint.send(self._last_pose)
         return time_usec
@@ -248,27 +268,42 @@ class PlantServer:
                 raise StopFlightError(f"no companion talked to the plant within {self.idle_timeout:g} s")
 
     def run_lockstep(self) -> None:
-        """Pose k out, wait for the answer to pose k, step. With a mocap delay of d >= 1 steps the pose of
-        step k + 1 does not depend on command k, so it goes out before step k is integrated: the companion
-        computes while the plant integrates, and the flight is the same as without the overlap."""
+        """The plant steps from t_k only with the answer to pose k (time_usec echoed), as PX4 SITL does.
+
+        With a mocap delay of d steps, the poses of steps k+1 .. k+d are already determined before step k is
+        integrated (they are samples of steps up to k), so up to ``min(d, LOCKSTEP_AHEAD)`` of them go out
+        ahead: the companion computes the next command while the plant integrates, and the flight is the same,
+        bit for bit, as with strict alternation (``strict_lockstep``, or a profile without delay).
+        """
         self.wait_for_peer()
         n_steps = int(round(self.cfg.duration / self.cfg.step))
-        overlap = self.plant.mocap.delay_steps >= 1
-        sent_ahead = False
+        ahead = 0 if self.strict_lockstep else min(self.plant.mocap.delay_steps, LOCKSTEP_AHEAD)
+        sent: dict[int, mavlink2.MAVLink_message] = {}
         while self.plant.k < n_steps and not self._stop:
-            t_usec = int(round(self.plant.k * self.cfg.step * 1e6)) if sent_ahead else self.send_pose()
+            k = self.plant.k
+            for j in range(max(sent, default=k - 1) + 1, min(k + ahead, n_steps - 1) + 1):
+                self.send_pose(j)
+                sent[j] = self._last_pose
+            if k not in sent:  # strict alternation: pose k only now that step k-1 is done
+                self.send_pose(k)
+                sent[k] = self._last_pose
+            t_usec = self.stamp(k)
             self.heartbeat()
-            sent = time.monotonic()
-            while not self._stop:
-                if self.handle(self.endpoint.poll(0.2), answer_time=t_usec):
-                    break
-                if time.monotonic() - sent > self.idle_timeout:
+            waiting_since = time.monotonic()
+            last_resend = waiting_since
+            while not self._stop and t_usec not in self.pending:
+                self.handle(self.endpoint.poll(0.2), answer_time=t_usec)
+                now = time.monotonic()
+                if now - waiting_since > self.idle_timeout:
                     raise StopFlightError(f"companion stopped answering at t={self.plant.t:.3f} s")
-                if time.monotonic() - self.last_command_wall > 1.0:
-                    self.endpoint.send(self._last_pose)  # the datagram may have been lost
-            sent_ahead = overlap and self.plant.k + 1 < n_steps
-            if sent_ahead:
-                self.send_pose(self.plant.k + 1)
+                if now - last_resend > 1.0:  # a datagram may have been lost: send the unanswered poses again
+                    last_resend = now
+                    for j in sorted(sent):
+                        self.endpoint.send(sent[j])
+            if self._stop:
+                break
+            self.apply(self.pending.pop(t_usec))
+            del sent[k]
             self.advance()
 
     def run_realtime(self) -> None:

@@ -131,7 +131,7 @@ def test_companion_drops_and_counts_bad_poses(children, mav_peer):
             me.send(pose(t + 1, q=[0.5, 0.0, 0.0, 0.0]))  # not a rotation
             expected["nonfinite"] += 4
         elif k == 40:
-            me.send(pose(good_times[-3]))
+            me.send(pose(good_times[-5]))  # older than the plant's resend window (qfc.loop.RESEND_WINDOW)
             me.send(pose(0))
             expected["time_backwards"] += 2
         elif k == 50:
@@ -187,3 +187,32 @@ def test_realtime_plant_drops_commands_from_the_past_and_spins_down_without_comm
     assert np.any(np.isclose(T, np.float32(GOOD_FRACTION) * 10.0))
     tail = truth["t"] > truth["t"][-1] - 0.2  # commands stopped at least 0.3 s before the end
     assert np.all(T[tail] == 0.0)
+
+
+def test_lockstep_steps_only_on_the_armed_answer_to_its_pose(plant, mav_peer, tmp_path):
+    """The companion says hello (disarmed, time 0) until the first pose arrives and disarms (time of its last
+    pose) when it stops; neither is the answer to a pose. A late hello and a disarm that comes with the last
+    answer must not put a zero-thrust step into the flight (it made the same seed give different logs)."""
+    import time
+
+    log = tmp_path / "truth.csv"
+    child, port = plant("--scenario", "hover", "--duration", "0.1", "--log", str(log))
+    me = mav_peer(wire.COMPANION_SYSID, wire.COMPANION_COMPID)
+    me.target = (LOOPBACK, port)
+    hello = wire.actuator_message(0, np.zeros(4), False, True)
+    me.send(hello)
+    for k in range(50):
+        pose, _ = me.recv(is_type("ATT_POS_MOCAP"), timeout=10)
+        assert pose.time_usec == 2000 * k
+        answer = me.pack(wire.actuator_message(pose.time_usec, np.full(4, GOOD_FRACTION), True, True))
+        if k == 0:
+            me.send(hello)  # a second hello, sent before the first pose reached the companion
+            time.sleep(0.05)
+        if k == 49:  # the last answer and the disarm in one read of the socket
+            answer += me.pack(wire.actuator_message(pose.time_usec, np.zeros(4), False, True))
+        me.send_raw(answer)
+    assert child.wait(10) == 0, child.output
+    truth = read_truth(log)
+    for i in range(1, 5):
+        np.testing.assert_allclose(truth[f"T_cmd{i}"], np.float32(GOOD_FRACTION) * 10.0, rtol=1e-6)
+    assert counters(last_line(child.output, "wire:"))["stale_answers"] == 2

@@ -5,6 +5,8 @@
     qfc demo     plant + companion as two processes, then the RMS table from the truth log
     qfc inject   inject or clear rotor faults in a running plant
     qfc modules  list the module names a config can choose
+    qfc calibrate  fault-free flights -> the fault diagnoser's disturbance bounds (41), D (40)
+    qfc report fd  fault diagnosis scored against the truth over seeded flights, Figs 13-18
     qfc monitor  live dashboard of a vehicle's zenoh telemetry
     qfc record   record the telemetry into an MCAP file;  qfc plot  PNG figures from a recording
     qfc router   a zenoh router for ground stations on other machines
@@ -62,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"UDP port to bind (default {DEFAULT_PORT}; 0 picks a free one)")
     p.add_argument("--log", type=Path, help="truth log CSV (default runs/truth-<time>.csv)")
     p.add_argument("--realtime", action="store_true", help="step on the wall clock instead of lockstep")
+    p.add_argument("--strict-lockstep", action="store_true",
+                   help="send each pose only after the previous step (by default, poses the mocap delay already "
+                        "fixes go out ahead so that plant and companion compute at once; same flight either way)")
     p.add_argument("--idle-timeout", type=float, default=30.0,
                    help="give up after this many seconds without a companion (default 30)")
     add_telemetry_options(p, "plant")
@@ -138,6 +143,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--jobs", type=int, default=1, help="flights in parallel (default 1)")
     q.add_argument("--out", type=Path, help="folder for the PNG figures (default runs/fd-<scenario>-<time>)")
     q.add_argument("--no-plots", action="store_true", help="print the tables only")
+    from qfc.controllers.compare import add_compare_parser
+
+    add_compare_parser(rsub)
+    from qfc.controllers.aem_synthesis import add_synth_parser
+
+    add_synth_parser(sub)
 
     sub.add_parser("modules", help="list the module names configs can choose")
     add_ground_verbs(sub)
@@ -165,7 +176,7 @@ def cmd_sitl(args) -> int:
     cfg = plant_config(profile, merge(overrides, extra), source)
     log = args.log or Path("runs") / f"truth-{time.strftime('%Y%m%d-%H%M%S')}.csv"
     server = PlantServer(cfg, args.port, log, lockstep=not args.realtime, host=args.host,
-                         idle_timeout=args.idle_timeout)
+                         idle_timeout=args.idle_timeout, strict_lockstep=args.strict_lockstep)
     from qfc.telemetry.options import attach_plant_telemetry, close_all
 
     closers = attach_plant_telemetry(args, server)
@@ -237,7 +248,17 @@ def cmd_report(args) -> int:
 
         return report_fd(args.scenario, list(range(args.seed0, args.seed0 + args.seeds)), args.duration,
                          args.jobs, None if args.no_plots else args.out or True)
+    if args.report == "compare":
+        from qfc.controllers.compare import run_compare
+
+        return run_compare(args)
     raise SystemExit(f"qfc report: unknown report {args.report!r}")
+
+
+def cmd_synth(args) -> int:
+    from qfc.controllers.aem_synthesis import run_synth
+
+    return run_synth(args)
 
 
 def cmd_modules(args) -> int:
@@ -252,7 +273,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     ground = getattr(args, "ground_handler", None)  # monitor, record, plot, router: qfc/telemetry/options.py
     handler = ground or {"sitl": cmd_sitl, "fly": cmd_fly, "demo": cmd_demo, "inject": cmd_inject,
-               "modules": cmd_modules, "calibrate": cmd_calibrate, "report": cmd_report}[args.verb]
+               "modules": cmd_modules, "calibrate": cmd_calibrate, "report": cmd_report,
+               "synth": cmd_synth}[args.verb]
     try:
         return handler(args)
     except ConfigError as exc:

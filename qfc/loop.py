@@ -51,6 +51,10 @@ class TickRecord:
 
 MODULE_SECTIONS = ("trajectory", "observer", "position_controller", "attitude_controller", "allocation")
 OPTIONAL_SECTIONS = ("diagnoser",)
+# A lockstep plant sends up to two poses ahead (sitl.server.LOCKSTEP_AHEAD) and, when an answer is lost, sends
+# every unanswered pose again: the companion answers a resend of its last three poses; older ones are dropped as
+# time going backwards.
+RESEND_WINDOW = 3
 
 
 def companion_config(
@@ -172,6 +176,7 @@ class Companion:
         self.last_time_usec: int | None = None
         self.last_answer: mavlink2.MAVLink_message | None = None
         self.last_sent: float | None = None
+        self.recent_answers: dict[int, mavlink2.MAVLink_message] = {}  # by pose time, for a plant's resend
         self.armed = False
         self._stop = False
         self.last_heartbeat = 0.0
@@ -194,11 +199,13 @@ class Companion:
             self.endpoint.counters["nonfinite"] += 1
             return
         if self.last_time_usec is not None and pose.time_usec <= self.last_time_usec:
-            if pose.time_usec == self.last_time_usec and self.last_answer is not None:
-                self.endpoint.send(self.last_answer)  # the plant resent a pose: our answer was lost
+            if pose.time_usec in self.recent_answers:
+                self.endpoint.send(self.recent_answers[pose.time_usec])  # the plant resent: our answer was lost
             else:
                 self.endpoint.counters["time_backwards"] += 1
             return
+        if self.last_sent is not None:
+            received = max(received, self.last_sent)  # a pose queued behind the previous tick starts now
         self.last_time_usec = pose.time_usec
         eta1 = pose.eta1[None, :].copy()
         eta1[:, 2] = self.unwrap.step(eta1[:, 2])
@@ -207,6 +214,9 @@ class Companion:
         self.armed = True
         fraction = np.minimum(np.maximum(record.rotors.thrust[0] / self.stack.p.T_max, 0.0), 1.0)
         self.last_answer = wire.actuator_message(pose.time_usec, fraction, True, self.lockstep)
+        self.recent_answers[pose.time_usec] = self.last_answer
+        if len(self.recent_answers) > RESEND_WINDOW:
+            del self.recent_answers[next(iter(self.recent_answers))]
         if self.last_sent is not None:
             self.stats.waits.append(received - self.last_sent)
         self.endpoint.send(self.last_answer)

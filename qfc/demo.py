@@ -41,10 +41,11 @@ def run_demo(scenario: str, realtime: bool = False, duration: float | None = Non
         return 1
     truth = read_truth(log)
     stack, _ = build_stack(scn.source, None, None)
-    table = index_table(truth["t"], tracking_errors(truth, stack.trajectory))
+    t0 = 5.0 if truth["t"][-1] >= 5.0 else 0.0  # from take-off (5 s) on; a shorter flight from its start
+    table = index_table(truth["t"], tracking_errors(truth, stack.trajectory), t0=t0)
     sim = truth["t"][-1] + (truth["t"][1] - truth["t"][0])
     print()
-    print(format_table(table, f"RMS index (21), DeltaT = 2 s, from t = 5 s; {scn.name}, seed "
+    print(format_table(table, f"RMS index (21), DeltaT = 2 s, from t = {t0:g} s; {scn.name}, seed "
                               f"{seed if seed is not None else scn.seed}, {mode}"))
     print(f"\n{len(truth['t'])} steps, {sim:.1f} s simulated in {wall:.1f} s wall "
           f"({len(truth['t']) / wall:.0f} steps/s, {sim / wall:.2f}x real time)")

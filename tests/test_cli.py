@@ -121,3 +121,15 @@ def test_interrupted_demo_stops_its_children(tmp_path, how):
     assert not any(alive(p) for p in children), children
     assert pids_with_argument(str(scenario)) == []
     assert (tmp_path / "demo" / "truth.csv").stat().st_size > 0  # the plant closed its log on the way out
+
+
+def test_realtime_demo_exits_0_and_reports_loop_health(tmp_path):
+    """Real time: the plant steps on the wall clock; the companion prints its latency and missed deadlines."""
+    scenario = private_scenario(tmp_path, 3.0)
+    result = run_qfc(["demo", "--realtime", "--scenario", str(scenario), "--out", str(tmp_path / "demo")],
+                     timeout=120)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "real time" in result.stdout and "RMS index (21)" in result.stdout
+    health = [ln for ln in result.stdout.splitlines() if "latency_us median=" in ln]
+    assert health and "missed_deadlines=" in health[-1], result.stdout
+    assert pids_with_argument(str(scenario)) == []

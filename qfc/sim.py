@@ -26,12 +26,14 @@ def simulate(
     duration: float | None = None,
     seed: int | None = None,
     on_tick=None,
+    companion: str | None = None,
 ) -> tuple[dict[str, np.ndarray], FlightStack]:
+    """``companion`` names the companion config (default: the scenario's)."""
     scn = load_scenario(scenario)
     extra = {"plant": {"duration": duration or scn.duration, "seed": scn.seed if seed is None else seed}}
     cfg = plant_config(scn.profile, merge(merge(scn.plant_overrides, plant_overrides or {}), extra), scn.source)
     plant = Plant(cfg)
-    ccfg, src = companion_config(scn.companion, merge(scn.companion_overrides, companion_overrides or {}))
+    ccfg, src = companion_config(companion or scn.companion, merge(scn.companion_overrides, companion_overrides or {}))
     stack = FlightStack(ccfg, src, load_vehicle(ccfg.get("vehicle", {}).get("name", "qball2")), 1, cfg.step)
     unwrap = YawUnwrapper(1)
     packer = wire.mavlink2.MAVLink(None, srcSystem=wire.PLANT_SYSID)

@@ -1,3 +1,3 @@
-"""Tracking controllers: position (10)-(12) and attitude (11b) with the laws (14)-(19)."""
+"""Tracking controllers: position (10)-(12) and attitude (11b) with the laws (14)-(19); AEM (27)."""
 
-from qfc.controllers import attitude, position  # noqa: F401  (register the modules)
+from qfc.controllers import aem, attitude, position  # noqa: F401  (register the modules)

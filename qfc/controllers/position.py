@@ -11,8 +11,18 @@ Sign convention: the gains are written positive and enter with a minus sign, so 
 thesis's printed hardware gains (k_i, k_p, k_d) = (0.006, 0.08, 0.06) fail that (0.0048 < 0.006);
 configs/companion/default.toml documents the gains used instead. Gains that are not Hurwitz are refused.
 
-The reference angles' first and second derivatives come from a second-order sliding-mode
-differentiator (qfc.observers.hosm) on phi*, theta*; psi_d's come from the trajectory.
+The reference angles' first and second derivatives (``reference_derivatives``), never raw finite differences:
+
+- ``"filter"``: a second-order command filter on phi*, theta* (linear, critically damped by default):
+  a'' = w^2 (phi* - a) - 2 zeta w a'. The attitude loop is given (a, a', a'') as (phi*, phi*', phi*''): exact
+  derivatives of the signal it tracks, with the mocap noise in phi* attenuated as w^2/s^2 above w. Integrated
+  exactly (zero-order hold on phi*, matrix exponential of the 2x2 filter).
+- ``"differentiator"``: the second-order sliding-mode differentiator (qfc.observers.hosm) on phi*, theta*,
+  with ``differentiator_discretization`` "euler" or "implicit".
+- ``"none"``: phi*' = phi*'' = 0.
+
+psi_d's derivatives come from the trajectory. ``thrust_and_reference_angles`` (10) and
+``ReferenceAngleDerivatives`` are shared with the AEM position controller (qfc.controllers.aem).
 """
 
 from __future__ import annotations
@@ -22,8 +32,85 @@ import numpy as np
 from qfc.config import ConfigError, Section
 from qfc.messages import AttitudeReference, Measurement, Reference, StateEstimate
 from qfc.model import QBall2Params
-from qfc.observers.hosm import SecondOrderDifferentiator, levant_gains
+from qfc.observers.hosm import DISCRETIZATIONS, SecondOrderDifferentiator, levant_gains
 from qfc.registry import register
+
+REFERENCE_DERIVATIVES = ("filter", "differentiator", "none")
+REFERENCE_KEYS = {"reference_derivatives", "differentiator_lipschitz", "differentiator_discretization",
+                  "reference_filter_bandwidth", "reference_filter_damping"}
+
+
+def thrust_and_reference_angles(nu: np.ndarray, yaw: np.ndarray, params: QBall2Params,
+                                max_tilt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(10): main thrust u_z = m u_m (N,) and (phi*, theta*) (N, 2) from the virtual control nu (N, 3) and psi_d.
+    phi*, theta* are clipped to +-max_tilt; nu_z + g is kept >= 0.1 g (never ask for a downward thrust)."""
+    nu_z_g = np.maximum(nu[:, 2] + params.g, 0.1 * params.g)
+    u_m = np.sqrt(nu[:, 0] ** 2 + nu[:, 1] ** 2 + nu_z_g**2)
+    spsi, cpsi = np.sin(yaw), np.cos(yaw)
+    tilt = np.empty((len(u_m), 2))
+    tilt[:, 0] = np.arcsin(np.minimum(np.maximum((nu[:, 0] * spsi - nu[:, 1] * cpsi) / u_m, -1.0), 1.0))
+    tilt[:, 1] = np.arctan((nu[:, 0] * cpsi + nu[:, 1] * spsi) / nu_z_g)
+    np.minimum(np.maximum(tilt, -max_tilt, out=tilt), max_tilt, out=tilt)
+    return params.mass * u_m, tilt
+
+
+class ReferenceAngleDerivatives:
+    """(phi*, theta*) -> the angles the attitude loop tracks and their first and second derivatives (N, 2) each;
+    see the module docstring for the three modes."""
+
+    def __init__(self, n_vehicles: int, mode: str = "filter", bandwidth: float = 40.0, damping: float = 1.0,
+                 lipschitz: float = 20.0, discretization: str = "euler"):
+        if mode not in REFERENCE_DERIVATIVES:
+            raise ValueError(f"reference_derivatives must be one of {', '.join(REFERENCE_DERIVATIVES)}, got {mode!r}")
+        self.mode = mode
+        self.w, self.zeta = bandwidth, damping
+        self.angle = np.zeros((n_vehicles, 2))
+        self.rate = np.zeros((n_vehicles, 2))
+        self.initialized = False
+        self.diff = SecondOrderDifferentiator(n_vehicles, 2, levant_gains(lipschitz), discretization)
+        self._dt: float | None = None
+        self._Phi = np.eye(2)
+        self._Gam = np.zeros(2)
+
+    def _discretize(self, dt: float) -> None:
+        """Exact zero-order-hold discretization of x' = F x + G u, x = (a, a'), F = [[0, 1], [-w^2, -2 zeta w]]."""
+        from scipy.linalg import expm
+
+        w, z = self.w, self.zeta
+        M = np.zeros((3, 3))
+        M[0, 1] = 1.0
+        M[1, 0], M[1, 1], M[1, 2] = -w * w, -2.0 * z * w, w * w
+        E = expm(M * dt)
+        self._Phi, self._Gam, self._dt = E[0:2, 0:2], E[0:2, 2], dt
+
+    def step(self, target: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self.mode == "none":
+            return target, np.zeros_like(target), np.zeros_like(target)
+        if self.mode == "differentiator":
+            self.diff.step(target, 0.0, dt)
+            return target, self.diff.z2.copy(), self.diff.z3.copy()
+        if not self.initialized:
+            self.angle, self.rate = np.array(target, dtype=float), np.zeros_like(target)
+            self.initialized = True
+        else:
+            if self._dt is None or abs(dt - self._dt) > 1e-12:
+                self._discretize(dt)
+            P, G = self._Phi, self._Gam
+            angle = P[0, 0] * self.angle + P[0, 1] * self.rate + G[0] * target
+            self.rate = P[1, 0] * self.angle + P[1, 1] * self.rate + G[1] * target
+            self.angle = angle
+        acc = self.w * self.w * (target - self.angle) - 2.0 * self.zeta * self.w * self.rate
+        return self.angle.copy(), self.rate.copy(), acc
+
+    @classmethod
+    def from_config(cls, s: Section, n: int, default: str = "filter") -> ReferenceAngleDerivatives:
+        return cls(
+            n, s.string("reference_derivatives", default, choices=REFERENCE_DERIVATIVES),
+            s.number("reference_filter_bandwidth", 40.0, lo=0.0, lo_open=True),
+            s.number("reference_filter_damping", 1.0, lo=0.0, lo_open=True),
+            s.number("differentiator_lipschitz", 20.0, lo=0.0, lo_open=True),
+            s.string("differentiator_discretization", "euler", choices=DISCRETIZATIONS),
+        )
 
 
 def pid_is_hurwitz(ki: float, kp: float, kd: float) -> bool:
@@ -43,8 +130,7 @@ class PositionPID:
         kd: np.ndarray,
         max_tilt: float = np.deg2rad(20.0),
         integral_limit: float = 0.5,
-        reference_derivatives: str = "differentiator",
-        differentiator_lipschitz: float = 20.0,
+        reference: ReferenceAngleDerivatives | None = None,
     ):
         self.p = params
         self.ki, self.kp, self.kd = (np.asarray(k, dtype=float) for k in (ki, kp, kd))
@@ -57,21 +143,18 @@ class PositionPID:
         self.max_tilt = max_tilt
         self.integral_limit = integral_limit
         self.integral = np.zeros((n_vehicles, 3))
-        self.reference_derivatives = reference_derivatives
-        self.angle_diff = SecondOrderDifferentiator(n_vehicles, 2, levant_gains(differentiator_lipschitz))
+        self.reference = reference or ReferenceAngleDerivatives(n_vehicles)
 
     @classmethod
     def from_config(cls, s: Section, params: QBall2Params, n: int, dt: float) -> PositionPID:
-        s.check_known({"type", "ki", "kp", "kd", "max_tilt_deg", "integral_limit", "reference_derivatives",
-                       "differentiator_lipschitz"})
+        s.check_known({"type", "ki", "kp", "kd", "max_tilt_deg", "integral_limit"} | REFERENCE_KEYS)
         try:
             return cls(
                 params, n,
                 s.vector("ki", 3, lo=0.0), s.vector("kp", 3, lo=0.0), s.vector("kd", 3, lo=0.0),
                 np.deg2rad(s.number("max_tilt_deg", 20.0, lo=1.0, hi=60.0)),
                 s.number("integral_limit", 0.5, lo=0.0),
-                s.string("reference_derivatives", "differentiator", choices=("differentiator", "none")),
-                s.number("differentiator_lipschitz", 20.0, lo=0.0, lo_open=True),
+                ReferenceAngleDerivatives.from_config(s, n),
             )
         except ValueError as exc:
             if isinstance(exc, ConfigError):
@@ -86,22 +169,16 @@ class PositionPID:
         self.integral = np.minimum(np.maximum(self.integral + dt * e, -lim), lim)
         nu_bar = -(self.ki * self.integral + self.kp * e + self.kd * eps)
         nu = nu_bar + p.Lambda_xi * est.xi2 + ref.acceleration - est.xi3
-        nu_z_g = np.maximum(nu[:, 2] + p.g, 0.1 * p.g)  # never ask for a downward thrust
-        u_m = np.sqrt(nu[:, 0] ** 2 + nu[:, 1] ** 2 + nu_z_g**2)
-        spsi, cpsi = np.sin(ref.yaw), np.cos(ref.yaw)
-        n = len(u_m)
-        angles = np.empty((n, 3))
-        angles[:, 0] = np.arcsin(np.minimum(np.maximum((nu[:, 0] * spsi - nu[:, 1] * cpsi) / u_m, -1.0), 1.0))
-        angles[:, 1] = np.arctan((nu[:, 0] * cpsi + nu[:, 1] * spsi) / nu_z_g)
-        tilt = angles[:, 0:2]
-        np.minimum(np.maximum(tilt, -self.max_tilt, out=tilt), self.max_tilt, out=tilt)
-        angles[:, 2] = ref.yaw
-        rates = np.zeros((n, 3))
-        accs = np.zeros((n, 3))
-        if self.reference_derivatives == "differentiator":
-            self.angle_diff.step(tilt, 0.0, dt)
-            rates[:, :2] = self.angle_diff.z2
-            accs[:, :2] = self.angle_diff.z3
-        rates[:, 2] = ref.yaw_rate
-        accs[:, 2] = ref.yaw_acceleration
-        return AttitudeReference(p.mass * u_m, angles, rates, accs)
+        return attitude_reference(nu, ref, self.p, self.max_tilt, self.reference, dt)
+
+
+def attitude_reference(nu: np.ndarray, ref: Reference, params: QBall2Params, max_tilt: float,
+                       derivatives: ReferenceAngleDerivatives, dt: float) -> AttitudeReference:
+    """(10) and the reference angles' derivatives: the position controllers' common output."""
+    thrust, tilt = thrust_and_reference_angles(nu, ref.yaw, params, max_tilt)
+    angle, rate, acc = derivatives.step(tilt, dt)
+    n = len(thrust)
+    angles, rates, accs = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    angles[:, :2], rates[:, :2], accs[:, :2] = angle, rate, acc
+    angles[:, 2], rates[:, 2], accs[:, 2] = ref.yaw, ref.yaw_rate, ref.yaw_acceleration
+    return AttitudeReference(thrust, angles, rates, accs)

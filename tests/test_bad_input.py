@@ -51,7 +51,9 @@ def test_plant_drops_and_counts_bad_commands(plant, mav_peer, tmp_path):
         good = me.pack(command(t, [GOOD_FRACTION] * 4))
         if k == 5:
             me.send_raw(GARBAGE)
-            expected["malformed"] += 1
+            me.send_raw(b"")
+            me.send_raw(good * 200)  # larger than any MAVLink datagram: cut off at MAX_DATAGRAM
+            expected["malformed"] += 3
         elif k == 10:
             me.send_raw(good[:-5])  # truncated
             expected["malformed"] += 1
@@ -118,9 +120,11 @@ def test_companion_drops_and_counts_bad_poses(children, mav_peer):
         t = 2000 * k
         if k == 10:
             me.send_raw(GARBAGE)
+            me.send_raw(b"")
             me.send_raw(me.pack(pose(t))[:-4])
             me.send_raw(corrupt_crc(me.pack(pose(t))))
-            expected["malformed"] += 3
+            me.send_raw(me.pack(pose(t)) * 100)  # larger than any MAVLink datagram: cut off at MAX_DATAGRAM
+            expected["malformed"] += 5
         elif k == 20:
             me.send(pose(t + 1), sysid=9)
             expected["unexpected_sender"] += 1

@@ -17,7 +17,7 @@ import pytest
 from qfc.cli import build_parser
 from qfc.cli import main as qfc_main
 from qfc.config import resolve
-from tests.support import REPO, alive, pids_with_argument, run_qfc
+from tests.support import REPO, alive, free_udp_port, pids_with_argument, run_qfc
 
 
 def verb_paths(parser: argparse.ArgumentParser, prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
@@ -133,3 +133,15 @@ def test_realtime_demo_exits_0_and_reports_loop_health(tmp_path):
     health = [ln for ln in result.stdout.splitlines() if "latency_us median=" in ln]
     assert health and "missed_deadlines=" in health[-1], result.stdout
     assert pids_with_argument(str(scenario)) == []
+
+
+def test_plant_without_a_companion_and_companion_without_a_plant_give_up_clearly(tmp_path):
+    result = run_qfc(["sitl", "--scenario", "hover", "--port", "0", "--idle-timeout", "0.5", "--log",
+                      str(tmp_path / "truth.csv")], timeout=30)
+    assert result.returncode == 3, result.stdout + result.stderr
+    assert "no companion talked to the plant within 0.5 s" in result.stdout
+    port = free_udp_port()
+    result = run_qfc(["fly", "--scenario", "hover", "--plant", f"127.0.0.1:{port}", "--idle-timeout", "0.5"],
+                     timeout=30)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert f"no pose from the plant at 127.0.0.1:{port}" in result.stdout and "qfc sitl" in result.stdout

@@ -159,3 +159,36 @@ def test_persistence_needs_the_condition_to_hold():
     # Switching off needs 100 samples of the condition being false, too.
     out = [bool(p.step(np.array([[False]]))[0, 0]) for _ in range(100)]
     assert all(out[:99]) and not out[99]
+
+
+def test_worst_case_tests_never_blame_a_healthy_rotor(params):
+    # rho_i, lambda of the worst-case form are the smallest f_i (f pair sum) over every d inside the bounds:
+    # with rotor i healthy they cannot be positive, whatever the disturbance and the other faults.
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        f = rng.uniform(0.0, 1.5, 4) * (rng.uniform(size=4) < 0.5)
+        d = rng.uniform(BOUNDS.lower, BOUNDS.upper)
+        cc = float(np.cos(rng.uniform(-0.3, 0.3)) * np.cos(rng.uniform(-0.3, 0.3)))
+        mu = residuals_76(params, f, d, cc)
+        rho, lam = iso.rho_lambda_worst_case(mu, BOUNDS, np.array([cc]), params)
+        assert np.all(rho[0][f == 0] <= 1e-12)
+        assert rho[0][f > 0].size == 0 or np.all(rho[0][f > 0] <= f[f > 0] + 1e-12)  # a lower bound of f_i
+        if f[0] == f[1] == 0:
+            assert lam[0, 0] <= 1e-12
+        if f[2] == f[3] == 0:
+            assert lam[0, 1] <= 1e-12
+
+
+def test_thesis_lambda_can_blame_a_healthy_pair_with_two_sided_bounds(params):
+    # Rotors 1, 2 faulty, 3, 4 healthy; d_psi at its upper bound while chi_psi < 0 makes sigma_psi the lower
+    # bound: lambda_2 of (43f) is then positive by min(|d_lower_psi|, |d_upper_psi|) Jz / (2 K_tau) less what the
+    # -D_z term takes away (d_z at its lower bound: D_z m / 2).
+    f = np.array([1.0, 1.2, 0.0, 0.0])
+    d = np.array([BOUNDS.lower[0], 0.0, 0.0, BOUNDS.upper[3]])
+    mu = residuals_76(params, f, d)
+    sig = iso.sigma(mu, BOUNDS)
+    _, lam = iso.rho_lambda(mu, sig, BOUNDS.D, np.ones(1), params)
+    _, lam_wc = iso.rho_lambda_worst_case(mu, BOUNDS, np.ones(1), params)
+    expected = 0.04 * params.Jz / (2 * params.K_tau) - 0.1 * params.mass / 2
+    assert lam[0, 1] == pytest.approx(expected) and expected > 0
+    assert lam_wc[0, 1] <= 1e-12  # exactly 0 here: d sits on the bounds the worst case takes

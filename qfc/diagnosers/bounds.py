@@ -19,7 +19,7 @@ from qfc.diagnosers.isolation import DisturbanceBounds
 from qfc.diagnosers.reduced_ftsmo import CHANNELS
 
 # Settings that change the residuals or the test function: a bounds file is valid only for the same values.
-SETTINGS = ("delta", "recursive_coefficients", "window", "start_time")
+SETTINGS = ("delta", "recursive_coefficients", "discretization", "window", "start_time")
 
 
 def widen(observed_lower: np.ndarray, observed_upper: np.ndarray, margin: float) -> DisturbanceBounds:
@@ -60,7 +60,10 @@ class Calibration:
         ]
         for key in SETTINGS:
             value = self.settings[key]
-            lines.append(f"{key} = {vec(np.asarray(value)) if isinstance(value, list | tuple) else f'{value:g}'}")
+            if isinstance(value, str):
+                lines.append(f'{key} = "{value}"')
+            else:
+                lines.append(f"{key} = {vec(np.asarray(value)) if isinstance(value, list | tuple) else f'{value:g}'}")
         lines += ["", "[observed]  # extremes of mu(chi3) over all calibration flights, t >= start_time",
                   f"lower = {vec(self.observed_lower)}", f"upper = {vec(self.observed_upper)}",
                   "", "[bounds]", f"lower = {vec(self.bounds.lower)}  # (41) d_lower",
@@ -96,6 +99,10 @@ def load_calibration(name: str, where: str) -> Calibration:
     for key in SETTINGS:
         if key == "recursive_coefficients":
             settings[key] = s.vector(key, 3)
+        elif key == "delta":
+            settings[key] = s.vector(key, 4)
+        elif key == "discretization":
+            settings[key] = s.string(key, "euler")
         else:
             settings[key] = s.number(key)
     return Calibration(DisturbanceBounds(lower, upper), np.array(o.vector("lower", 4)),
@@ -105,8 +112,13 @@ def load_calibration(name: str, where: str) -> Calibration:
 
 def check_settings(cal: Calibration, settings: dict[str, Any], where: str) -> None:
     for key in SETTINGS:
-        mine, theirs = np.asarray(settings[key], float), np.asarray(cal.settings[key], float)
-        if mine.shape != theirs.shape or not np.allclose(mine, theirs):
+        mine, theirs = settings[key], cal.settings[key]
+        if isinstance(mine, str) or isinstance(theirs, str):
+            same = mine == theirs
+        else:
+            a, b = np.asarray(mine, float), np.asarray(theirs, float)
+            same = a.shape == b.shape and np.allclose(a, b)
+        if not same:
             raise ConfigError(f"{where} {key}: {settings[key]} differs from the {cal.settings[key]} that the bounds "
                               f"in {cal.provenance.get('source')} were calibrated with; recalibrate "
                               "(`qfc calibrate`) or use the same setting")

@@ -38,7 +38,9 @@ class Flight:
     wall: float
 
 
-def fly(scenario: str, seed: int, overrides: dict[str, Any] | None = None, duration: float | None = None) -> Flight:
+def fly(scenario: str, seed: int, overrides: dict[str, Any] | None = None, duration: float | None = None,
+        plant_overrides: dict[str, Any] | None = None) -> Flight:
+    """One seeded flight; ``overrides`` change the companion config, ``plant_overrides`` the plant's."""
     from qfc.sim import simulate
 
     scn = load_scenario(scenario)
@@ -60,7 +62,7 @@ def fly(scenario: str, seed: int, overrides: dict[str, Any] | None = None, durat
         k += 1
 
     start = time.perf_counter()
-    truth, stack = simulate(scenario, overrides, duration=duration, seed=seed, on_tick=tap)
+    truth, stack = simulate(scenario, overrides, plant_overrides, duration=duration, seed=seed, on_tick=tap)
     wall = time.perf_counter() - start
     if stack.diagnoser is None:
         raise ConfigError(f"{scn.source}: no [diagnoser] table: add one (type = \"reduced_ftsmo\")")

@@ -22,28 +22,34 @@ from typing import Any
 
 import numpy as np
 
-from qfc.config import Section
+from qfc.config import ConfigError, Section
 from qfc.diagnosers import isolation as iso
 from qfc.diagnosers.bounds import Calibration, check_settings, load_calibration
+from qfc.diagnosers.isolation import ISOLATION_TESTS
 from qfc.diagnosers.reduced_ftsmo import ReducedFTSMO
 from qfc.diagnosers.testfunction import MovingAverage, Persistence
 from qfc.messages import Diagnosis, Measurement, StateEstimate
 from qfc.model import QBall2Params
-from qfc.observers.hosm import LEVANT_RECURSIVE
+from qfc.observers.hosm import DISCRETIZATIONS, LEVANT_RECURSIVE
 from qfc.registry import register
 
-KEYS = {"type", "bounds", "delta", "recursive_coefficients", "window", "persistence", "start_time", "min_thrust"}
+KEYS = {"type", "bounds", "delta", "recursive_coefficients", "discretization", "window", "persistence",
+        "start_time", "min_thrust", "isolation_test"}
 
 
 def read_settings(s: Section) -> dict[str, Any]:
     s.check_known(KEYS)
+    if any(d <= 0 for d in s.vector("delta", 4, [10.0] * 4)):
+        raise ConfigError(f"{s.where} delta: must be > 0 (one value, or one per channel z, phi, theta, psi)")
     return {
-        "delta": s.number("delta", 10.0, lo=0.0, lo_open=True),
+        "delta": s.vector("delta", 4, [10.0] * 4, lo=0.0),
         "recursive_coefficients": s.vector("recursive_coefficients", 3, LEVANT_RECURSIVE, lo=0.0),
+        "discretization": s.string("discretization", "euler", choices=DISCRETIZATIONS),
         "window": s.number("window", 1.0, lo=0.0, lo_open=True),
         "start_time": s.number("start_time", 5.0, lo=0.0),
         "persistence": s.integer("persistence", 100, lo=1),
         "min_thrust": s.number("min_thrust", 0.2, lo=0.0, lo_open=True),
+        "isolation_test": s.string("isolation_test", "worst_case", choices=ISOLATION_TESTS),
     }
 
 
@@ -54,7 +60,8 @@ class ResidualMonitor:
         self.p = params
         self.n = n_vehicles
         self.settings = settings
-        self.observer = ReducedFTSMO(params, n_vehicles, settings["delta"], tuple(settings["recursive_coefficients"]))
+        self.observer = ReducedFTSMO(params, n_vehicles, settings["delta"], tuple(settings["recursive_coefficients"]),
+                                     settings["discretization"])
         window = max(1, int(round(settings["window"] / dt)))
         self.residual_average = MovingAverage(n_vehicles, 4, window)
         self.thrust_average = MovingAverage(n_vehicles, 4, window)
@@ -92,6 +99,7 @@ class FaultDiagnoser(ResidualMonitor):
         self.detection = Persistence(n_vehicles, 1, settings["persistence"])
         self.alarms = Persistence(n_vehicles, 4, settings["persistence"])
         self.min_thrust = settings["min_thrust"]
+        self.isolation_test = settings["isolation_test"]
         self.loe_estimate = np.zeros((n_vehicles, 4))
 
     @classmethod
@@ -107,11 +115,17 @@ class FaultDiagnoser(ResidualMonitor):
         cc = np.cos(meas.eta1[:, 0]) * np.cos(meas.eta1[:, 1])
         sig = iso.sigma(mu, self.bounds)
         rho, lam = iso.rho_lambda(mu, sig, self.D, cc, self.p)
+        if self.isolation_test == "worst_case":
+            rho_test, lam_test = iso.rho_lambda_worst_case(mu, self.bounds, cc, self.p)
+        else:
+            rho_test, lam_test = rho, lam
         detected_now = iso.detect(mu, self.D) & active
-        alarms_now = iso.isolate(mu, self.D, rho, lam) & detected_now[:, None]
+        alarms_now = iso.isolate(mu, self.D, rho_test, lam_test) & detected_now[:, None]
         detected = self.detection.step(detected_now[:, None])[:, 0].copy()
         alarms = self.alarms.step(alarms_now).copy()
-        f_hat = iso.identify(alarms, mu, sig, cc, self.p)
+        # (45): rho_i of (43) is row i of M^-1 zeta^-1 (sigma - mu) (tests/test_fd_isolation.py checks
+        # iso.identify against it), so f_hat = A rho without forming the matrix every tick.
+        f_hat = np.where(alarms, rho, 0.0)
         thrust = self.thrust_average.value
         ok = thrust > self.min_thrust
         ratio = np.clip(f_hat / np.where(ok, thrust, 1.0), 0.0, 1.0)

@@ -17,12 +17,14 @@ Conventions stated here (the thesis leaves them open):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
 from qfc.model import QBall2Params, mixer_matrix
 
 Z, PHI, THETA, PSI = 0, 1, 2, 3
+ISOLATION_TESTS = ("worst_case", "thesis")
 
 
 @dataclass(frozen=True)
@@ -106,9 +108,15 @@ def isolate(mu: np.ndarray, D: np.ndarray, rho: np.ndarray, lam: np.ndarray) -> 
     return np.stack([a1, a2, a3, a4], axis=1)
 
 
+@lru_cache(maxsize=8)
+def mixer_inverse(p: QBall2Params) -> np.ndarray:
+    """M^-1 of the mixer (2)."""
+    return np.linalg.inv(mixer_matrix(p))
+
+
 def identification_matrix(p: QBall2Params, cc: np.ndarray) -> np.ndarray:
     """M^-1 zeta^-1(chi1) of (45), (N, 4, 4)."""
-    m_inv = np.linalg.inv(mixer_matrix(p))
+    m_inv = mixer_inverse(p)
     zeta_inv = np.empty((cc.shape[0], 4))
     zeta_inv[:, 0] = p.mass / cc
     zeta_inv[:, 1:] = p.inertia
@@ -119,3 +127,26 @@ def identify(alarms: np.ndarray, mu: np.ndarray, sig: np.ndarray, cc: np.ndarray
     """Fault identification (45): f_hat = A M^-1 zeta^-1(chi1) (sigma - mu(chi3)), (N, 4) in N."""
     unmasked = np.einsum("nij,nj->ni", identification_matrix(p, cc), sig - mu)
     return np.where(alarms, unmasked, 0.0)
+
+
+def rho_lambda_worst_case(mu: np.ndarray, bounds: DisturbanceBounds, cc: np.ndarray,
+                          p: QBall2Params) -> tuple[np.ndarray, np.ndarray]:
+    """Isolation tests that hold for every disturbance inside the bounds (41), (N, 4) and (N, 2).
+
+    From (76)/(78), f = W (d - chi3) with W = M^-1 zeta^-1(chi1). rho_i here is the smallest f_i over
+    d in [d_lower, d_upper] and lambda_1, lambda_2 the smallest f1 + f2 and f3 + f4, so rho_i > 0 (lambda > 0)
+    means no admissible disturbance explains the residuals with a healthy rotor i (pair). The thesis's
+    (43) puts sigma (42) in place of d; with bounds on both sides of zero its rho and lambda can be positive
+    for a healthy rotor by up to min(|d_lower|, |d_upper|) times the yaw gain Jz/(2 K_tau) (measured: false
+    A3 = A4 alarms during rotor 1-2 faults, see `qfc report fd`); ``isolation_test = "thesis"`` selects (43).
+    """
+    W = identification_matrix(p, cc)  # (N, 4, 4)
+    lo = (bounds.lower - mu)[:, None, :]
+    hi = (bounds.upper - mu)[:, None, :]
+
+    def smallest(weights: np.ndarray) -> np.ndarray:
+        return np.minimum(weights * lo, weights * hi).sum(axis=2)
+
+    rho = smallest(W)
+    lam = smallest(np.stack([W[:, 0] + W[:, 1], W[:, 2] + W[:, 3]], axis=1))
+    return rho, lam

@@ -16,10 +16,13 @@ chi_theta = d_theta + (L/Jy)(f2 - f1); chi_psi = d_psi + (K_tau/Jz)(f3 + f4 - f1
 
 Gains: the non-recursive form of qfc.observers.hosm (Levant's recursive coefficients (3, 1.5, 1.1) with the
 Lipschitz bound delta-bar = 10 give the thesis's 6.463 / 4.743 / 11 in recursive form, k = (6.463, 12.06, 11)
-here). Discretization: that of SecondOrderDifferentiator (explicit Euler with the newest measurement).
+here). delta-bar may be given per channel (Theorem 5 holds per channel: each needs the Lipschitz constant of its
+own total uncertainty Delta_n). Discretization: SecondOrderDifferentiator's ("euler" or "implicit").
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -40,11 +43,12 @@ def zeta_diagonal(p: QBall2Params, eta1: np.ndarray) -> np.ndarray:
 class ReducedFTSMO:
     """FT-SMO (37) for N vehicles; ``residuals`` is chi3_hat (38), (N, 4) in (z, phi, theta, psi) order."""
 
-    def __init__(self, params: QBall2Params, n_vehicles: int = 1, lipschitz: float = 10.0,
-                 recursive: tuple[float, float, float] = LEVANT_RECURSIVE):
+    def __init__(self, params: QBall2Params, n_vehicles: int = 1, lipschitz: float | Sequence[float] = 10.0,
+                 recursive: tuple[float, float, float] = LEVANT_RECURSIVE, discretization: str = "euler"):
         self.p = params
-        self.gains = levant_gains(lipschitz, recursive)
-        self.hosm = SecondOrderDifferentiator(n_vehicles, 4, self.gains)
+        deltas = np.broadcast_to(np.asarray(lipschitz, dtype=float), (4,))
+        self.gains = np.stack([levant_gains(float(d), recursive) for d in deltas], axis=1)  # (3, 4)
+        self.hosm = SecondOrderDifferentiator(n_vehicles, 4, self.gains, discretization)
         self._MT = mixer_matrix(params).T
         self._damping = np.concatenate([[params.az], params.Lambda_eta])
         self._chi1 = np.zeros((n_vehicles, 4))

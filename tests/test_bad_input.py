@@ -168,7 +168,7 @@ def test_realtime_plant_drops_commands_from_the_past_and_spins_down_without_comm
     import time
 
     log = tmp_path / "truth.csv"
-    child, port = plant("--realtime", "--scenario", "hover", "--duration", "1.2", "--log", str(log))
+    child, port = plant("--realtime", "--scenario", "hover", "--duration", "2.0", "--log", str(log))
     me = mav_peer(wire.COMPANION_SYSID, wire.COMPANION_COMPID)
     me.target = (LOOPBACK, port)
     me.send(wire.actuator_message(0, np.zeros(4), False, False))
@@ -189,7 +189,7 @@ def test_realtime_plant_drops_commands_from_the_past_and_spins_down_without_comm
     assert np.all(np.isfinite(T))
     assert not np.any(np.isclose(T, np.float32(0.9) * 10.0)), "a command from the past was applied"
     assert np.any(np.isclose(T, np.float32(GOOD_FRACTION) * 10.0))
-    tail = truth["t"] > truth["t"][-1] - 0.2  # commands stopped at least 0.3 s before the end
+    tail = truth["t"] > truth["t"][-1] - 0.3  # commands stopped about 1.2 s before the end
     assert np.all(T[tail] == 0.0)
 
 

@@ -93,8 +93,9 @@ def test_plant_drops_and_counts_bad_commands(plant, mav_peer, tmp_path):
 
 def test_companion_drops_and_counts_bad_poses(children, mav_peer):
     me = mav_peer(wire.PLANT_SYSID, wire.PLANT_COMPID)
-    fly = Child(["fly", "--scenario", "hover", "--plant", f"{LOOPBACK}:{me.port}", "--idle-timeout", "1"],
-                echo=False)
+    # --duration 0.3: the companion stops after answering the last good pose (t = 0.298 s) below.
+    fly = Child(["fly", "--scenario", "hover", "--plant", f"{LOOPBACK}:{me.port}", "--duration", "0.3",
+                 "--idle-timeout", "10"], echo=False)
     children.append(fly)
     hello, me.target = me.recv(is_type("HIL_ACTUATOR_CONTROLS"), timeout=30)
     assert not hello.mode & wire.ARMED_FLAG  # disarmed until the first pose

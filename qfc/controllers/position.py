@@ -11,12 +11,19 @@ Sign convention: the gains are written positive and enter with a minus sign, so 
 thesis's printed hardware gains (k_i, k_p, k_d) = (0.006, 0.08, 0.06) fail that (0.0048 < 0.006);
 configs/companion/default.toml documents the gains used instead. Gains that are not Hurwitz are refused.
 
-The reference angles' first and second derivatives (``reference_derivatives``), never raw finite differences:
+The reference angles' first and second derivatives (``reference_derivatives``), never raw finite differences
+of noisy signals:
 
+- ``"nominal"``: the derivatives of (10) along the reference itself, phi_d(t) = (10)(nu_d(t), psi_d(t)) with
+  nu_d = xi_d'' + Lambda_xi xi_d' (zero tracking error, zero disturbance estimate): a smooth, noise-free
+  function of time built from the trajectory's analytic derivatives, differentiated by second-order backward
+  differences over the last three ticks (exact data, round-off only). The feedback part of phi* is left to
+  the attitude law's robustness; it closes no loop through the estimates.
 - ``"filter"``: a second-order command filter on phi*, theta* (linear, critically damped by default):
   a'' = w^2 (phi* - a) - 2 zeta w a'. The attitude loop is given (a, a', a'') as (phi*, phi*', phi*''): exact
-  derivatives of the signal it tracks, with the mocap noise in phi* attenuated as w^2/s^2 above w. Integrated
-  exactly (zero-order hold on phi*, matrix exponential of the 2x2 filter).
+  derivatives of the signal it tracks; noise in phi* reaches a as w^2/s^2 above w, a' as w^2/s, but a'' only
+  through w^2 (a'' = w^2 (phi* - a) - ...), which is why this mode tracks worse than "nominal" on the realistic
+  profile. Integrated exactly (zero-order hold on phi*, matrix exponential of the 2x2 filter).
 - ``"differentiator"``: the second-order sliding-mode differentiator (qfc.observers.hosm) on phi*, theta*,
   with ``differentiator_discretization`` "euler" or "implicit".
 - ``"none"``: phi*' = phi*'' = 0.
@@ -35,7 +42,7 @@ from qfc.model import QBall2Params
 from qfc.observers.hosm import DISCRETIZATIONS, SecondOrderDifferentiator, levant_gains
 from qfc.registry import register
 
-REFERENCE_DERIVATIVES = ("filter", "differentiator", "none")
+REFERENCE_DERIVATIVES = ("nominal", "filter", "differentiator", "none")
 REFERENCE_KEYS = {"reference_derivatives", "differentiator_lipschitz", "differentiator_discretization",
                   "reference_filter_bandwidth", "reference_filter_damping"}
 
@@ -58,7 +65,7 @@ class ReferenceAngleDerivatives:
     """(phi*, theta*) -> the angles the attitude loop tracks and their first and second derivatives (N, 2) each;
     see the module docstring for the three modes."""
 
-    def __init__(self, n_vehicles: int, mode: str = "filter", bandwidth: float = 40.0, damping: float = 1.0,
+    def __init__(self, n_vehicles: int, mode: str = "nominal", bandwidth: float = 40.0, damping: float = 1.0,
                  lipschitz: float = 20.0, discretization: str = "euler"):
         if mode not in REFERENCE_DERIVATIVES:
             raise ValueError(f"reference_derivatives must be one of {', '.join(REFERENCE_DERIVATIVES)}, got {mode!r}")
@@ -68,6 +75,7 @@ class ReferenceAngleDerivatives:
         self.rate = np.zeros((n_vehicles, 2))
         self.initialized = False
         self.diff = SecondOrderDifferentiator(n_vehicles, 2, levant_gains(lipschitz), discretization)
+        self._nominal: list[tuple[float, np.ndarray]] = []  # (dt to the previous sample, phi_d) for 3 ticks
         self._dt: float | None = None
         self._Phi = np.eye(2)
         self._Gam = np.zeros(2)
@@ -83,7 +91,11 @@ class ReferenceAngleDerivatives:
         E = expm(M * dt)
         self._Phi, self._Gam, self._dt = E[0:2, 0:2], E[0:2, 2], dt
 
-    def step(self, target: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def step(self, target: np.ndarray, dt: float,
+             nominal: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``target``: phi*, theta* (N, 2); ``nominal``: the same from the reference alone (mode "nominal")."""
+        if self.mode == "nominal":
+            return (target, *self._nominal_derivatives(target if nominal is None else nominal, dt))
         if self.mode == "none":
             return target, np.zeros_like(target), np.zeros_like(target)
         if self.mode == "differentiator":
@@ -102,8 +114,25 @@ class ReferenceAngleDerivatives:
         acc = self.w * self.w * (target - self.angle) - 2.0 * self.zeta * self.w * self.rate
         return self.angle.copy(), self.rate.copy(), acc
 
+    def _nominal_derivatives(self, nominal: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Backward differences on a non-uniform grid of the last three nominal angles."""
+        self._nominal = [*self._nominal[-2:], (dt, np.array(nominal, dtype=float))]
+        zero = np.zeros_like(nominal)
+        if len(self._nominal) < 2:
+            return zero, zero
+        h1, y1 = self._nominal[-2]
+        h0, y0 = self._nominal[-1]
+        rate = (y0 - y1) / h0
+        if len(self._nominal) < 3:
+            return rate, zero
+        y2 = self._nominal[-3][1]
+        prev_rate = (y1 - y2) / h1
+        acc = 2.0 * (rate - prev_rate) / (h0 + h1)
+        rate = rate + 0.5 * h0 * acc  # second-order accurate at the newest sample
+        return rate, acc
+
     @classmethod
-    def from_config(cls, s: Section, n: int, default: str = "filter") -> ReferenceAngleDerivatives:
+    def from_config(cls, s: Section, n: int, default: str = "nominal") -> ReferenceAngleDerivatives:
         return cls(
             n, s.string("reference_derivatives", default, choices=REFERENCE_DERIVATIVES),
             s.number("reference_filter_bandwidth", 40.0, lo=0.0, lo_open=True),
@@ -176,7 +205,11 @@ def attitude_reference(nu: np.ndarray, ref: Reference, params: QBall2Params, max
                        derivatives: ReferenceAngleDerivatives, dt: float) -> AttitudeReference:
     """(10) and the reference angles' derivatives: the position controllers' common output."""
     thrust, tilt = thrust_and_reference_angles(nu, ref.yaw, params, max_tilt)
-    angle, rate, acc = derivatives.step(tilt, dt)
+    nominal = None
+    if derivatives.mode == "nominal":
+        nu_d = ref.acceleration + params.Lambda_xi * ref.velocity
+        nominal = thrust_and_reference_angles(nu_d, ref.yaw, params, max_tilt)[1]
+    angle, rate, acc = derivatives.step(tilt, dt, nominal)
     n = len(thrust)
     angles, rates, accs = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
     angles[:, :2], rates[:, :2], accs[:, :2] = angle, rate, acc

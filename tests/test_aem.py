@@ -158,3 +158,22 @@ def test_gsto_estimates_position_and_velocity(params):
     # Explicit Euler leaves the sign term's chattering, of order h k2 / 2 = 0.02 m/s with the thesis's gains.
     assert max(errs[int(5.0 / DT):]) < 0.05
     assert np.mean(errs[int(5.0 / DT):]) < 0.02
+
+
+def test_synth_verb_prints_the_comparison_and_writes_the_config(tmp_path, capsys):
+    import tomllib
+
+    from qfc.cli import main
+
+    out = tmp_path / "aem.toml"
+    assert main(["synth", "aem", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "5.7372" in text and "67.9953" in text  # the thesis's printed gains, next to ours
+    assert "(32c)" in text
+    cfg = tomllib.loads(out.read_text())
+    assert cfg["observer"]["type"] == "gsto" and cfg["attitude_controller"]["type"] == "aem"
+    # The printed (32a) is reported infeasible, with exit status 1 and no config written.
+    bad = tmp_path / "printed.toml"
+    assert main(["synth", "aem", "--form", "printed", "--out", str(bad)]) == 1
+    assert "infeasible" in capsys.readouterr().out
+    assert not bad.exists()

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from qfc.config import ConfigError, load_toml
+from qfc.config import ConfigError, load_toml, resolve
 from qfc.loop import FlightStack, companion_config
 from qfc.scenario import load_scenario
 from sitl.plant import load_vehicle, plant_config
@@ -147,3 +147,22 @@ def test_qfc_with_a_missing_scenario_exits_2(tmp_path):
     result = run_qfc(["fly", "--scenario", str(tmp_path / "nowhere.toml")], timeout=30)
     assert result.returncode == 2
     assert len(result.stderr.strip().splitlines()) == 1 and "no such config file" in result.stderr
+
+
+def test_qfc_fly_with_a_bad_companion_config_file(tmp_path):
+    text = (resolve("default", "companion").read_text()
+            .replace("type = \"ctc\"", "type = \"ctcc\"", 1))
+    assert "ctcc" in text
+    path = write(tmp_path, "bad_companion.toml", text)
+    result = run_qfc(["fly", "--config", str(path), "--idle-timeout", "1"], timeout=30)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(path) in lines[0] and "[attitude_controller] type" in lines[0]
+    assert "ctcc" in lines[0] and "ctc" in lines[0].split("known:")[1]
+
+
+def test_qfc_sitl_with_an_unknown_profile(tmp_path):
+    result = run_qfc(["sitl", "--profile", "windy", "--port", "0", "--log", str(tmp_path / "t.csv")], timeout=30)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "windy.toml: no such config file" in lines[0]

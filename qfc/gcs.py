@@ -138,6 +138,7 @@ class GcsView:
         self._emit(mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_GENERIC,
                                                       base, MODE_NUMBERS.get(mode, 255), status, 3))
         load, drop_rate, errors, missed = 0, 0, 0, 0
+        queue = getattr(self, "queue", None)  # the worker may wake before __init__ has stored it
         c = self.companion
         if c is not None:
             lat = c.stats.latencies[-200:]
@@ -148,7 +149,7 @@ class GcsView:
             drop_rate = int(min(10000, 10000 * counters.dropped() / max(1, counters["received"])))
             missed = min(65535, c.stats.missed)
         self._emit(mavlink2.MAVLink_sys_status_message(0, 0, 0, load, 65535, -1, -1, drop_rate, errors, missed,
-                                                       min(65535, self.queue.dropped), 0, 0))
+                                                       min(65535, queue.dropped if queue else 0), 0, 0))
 
     def close(self) -> None:
         if self.companion is not None:

@@ -57,20 +57,13 @@ _TRUTH_FIELDS = [("position", 1, 4), ("velocity", 4, 7), ("attitude", 7, 10), ("
                  ("d_eta", 28, 31)]
 
 
-def _slices(layout) -> list[tuple[str, str, int, int]]:
-    out, at = [], 0
-    for key, fieldname, width, _ in layout:
-        out.append((key, fieldname, at, at + width))
-        at += width
-    return out
-
-
-def unpack_row(row: list[float], slices: list[tuple[str, str, int, int]], into: dict[str, dict[str, Any]]) -> None:
-    """Flat row -> {key: {field: value}} (width-1 fields as scalars, boolean fields as bools)."""
-    for key, fieldname, a, b in slices:
-        v: Any = row[a] if b - a == 1 else row[a:b]
+def unpack_fields(fields: list[Any], layout, i: int, into: dict[str, dict[str, Any]]) -> None:
+    """Vehicle i's values of one tick's ``[getter(record).tolist() for each layout entry]`` ->
+    {key: {field: value}} (width-1 fields as scalars, boolean fields as bools)."""
+    for (key, fieldname, _width, _getter), values in zip(layout, fields, strict=True):
+        v: Any = values[i]
         if (key, fieldname) in _BOOL_FIELDS:
-            v = bool(v) if b - a == 1 else [bool(x) for x in v]
+            v = bool(v) if not isinstance(v, list) else [bool(x) for x in v]
         into.setdefault(key, {})[fieldname] = v
 
 
@@ -157,8 +150,6 @@ class CompanionTelemetry:
         self.queue = BackgroundQueue(self._publish, cfg.queue_length, name="qfc-telemetry-companion")
         self.state_clock = _Decimator(cfg.state_rate_hz)
         self.health_clock = _Decimator(cfg.health_rate_hz)
-        self._slices = _slices(_LAYOUT)
-        self._fd_slices = _slices(_FD_LAYOUT)
         self._getters = [g for *_, g in _LAYOUT]
         self._fd_getters = [g for *_, g in _FD_LAYOUT]
         self.state_seq = 0
@@ -179,13 +170,10 @@ class CompanionTelemetry:
         t = record.measurement.t
         self.last_t = t
         if self.state_clock.due(t):
-            rows = np.concatenate([np.reshape(g(record), (self.stack.n, -1)) for g in self._getters], axis=1)
-            fd = None
+            fields = [g(record).tolist() for g in self._getters]
             d = record.diagnosis
-            if d is not None:
-                fd = np.concatenate([np.reshape(g(d), (self.stack.n, -1)) for g in self._fd_getters],
-                                    axis=1).tolist()
-            self.queue.put(("state", t, time.time(), self.state_seq, rows.tolist(), fd))
+            fd = [g(d).tolist() for g in self._fd_getters] if d is not None else None
+            self.queue.put(("state", t, time.time(), self.state_seq, fields, fd))
             self.state_seq += 1
             mode = self._current_mode(t)
             if mode[:2] != self.mode[:2]:
@@ -222,10 +210,10 @@ class CompanionTelemetry:
                 common = {"t": t, "wall": wall, "seq": item[3], "vehicle": v}
                 if kind == "state":
                     out: dict[str, dict[str, Any]] = {}
-                    unpack_row(item[4][i], self._slices, out)
+                    unpack_fields(item[4], _LAYOUT, i, out)
                     out["thrust"]["t_max"] = float(self.stack.p.T_max)
                     if item[5] is not None:
-                        unpack_row(item[5][i], self._fd_slices, out)
+                        unpack_fields(item[5], _FD_LAYOUT, i, out)
                         out["residuals"]["thresholds"] = self.thresholds[i] if self.thresholds else None
                     for name, fields in out.items():
                         self.sink.put(keys.key(v, name), {**common, **fields})

@@ -11,7 +11,7 @@ from qfc.config import ConfigError
 from qfc.controllers.compare import ControllerEntry, Trial, load_spec, summarize
 from qfc.metrics import AXES
 
-CONTROLLERS = ("pid", "sta", "ctc", "stsmc", "ntsmc", "aem")
+CONTROLLERS = ("pid", "sta", "ctc", "stsmc", "ntsmc", "aem", "aem_fast")
 
 
 def test_spec_lists_every_controller():
@@ -21,7 +21,7 @@ def test_spec_lists_every_controller():
 
 
 def test_short_comparison_has_a_row_per_controller(tmp_path, capsys):
-    rc = main(["report", "compare", "--trials", "2", "--duration", "6", "--out", str(tmp_path)])
+    rc = main(["report", "compare", "--trials", "2", "--duration", "5.5", "--out", str(tmp_path)])
     assert rc == 0
     out = capsys.readouterr().out
     assert "2 trial(s) per controller" in out

@@ -3,7 +3,7 @@
 Every sample is one JSON object (encoding ``application/json``) with the common fields ``t`` (sim time, s,
 the pose's time stamp), ``wall`` (publisher's wall clock, Unix s), ``seq`` (per-key counter from 0: a gap
 means a lost sample) and ``vehicle``. Vectors are in the thesis frames (world x forward, y left, z up;
-Z-Y-X Euler angles phi, theta, psi), rotors in mixer (2) order 1..4. ``SCHEMAS`` gives the JSON schema of
+Z-Y-X Euler angles phi, theta, psi), rotors in mixer (2) order 1..4. ``schema(name)`` gives the JSON schema of
 each key (the recorder writes them into MCAP channels).
 """
 

@@ -103,3 +103,46 @@ def test_loss_of_effectiveness_scales_the_delivered_thrust(params):
     row = dict(zip(["T_del1", "T_del2", "gamma2"], p.truth_row()[[17, 18, 22]], strict=True))
     assert row["gamma2"] == 0.25
     assert row["T_del2"] == pytest.approx(0.75 * row["T_del1"], rel=1e-12)
+
+
+def thesis_74(t: float, theta_offset: float = 3.0) -> np.ndarray:
+    """(74a)-(74f) as printed in the thesis (Ch. 5.4.1); (75) changes 3 to 2 in (74e)."""
+    w1, w2, w3, w4, w5, w6 = 0.2, 0.3, 0.4, 2.0, 3.0, 4.0
+    return np.array([
+        0.2 + 0.1 * (np.sin(w1 * t) + np.cos(w6 * t)),
+        -0.2 + 0.1 * (np.sin(w5 * t) - np.cos(w2 * t)),
+        -2.0 - np.sin(w3 * t) + np.cos(w4 * t),
+        -2.0 - 0.5 * (np.cos(w3 * t) + np.sin(w6 * t)),
+        theta_offset - 0.5 * (np.sin(w1 * t) - np.cos(w5 * t)),
+        1.5 + 0.5 * (np.sin(w2 * t) + np.cos(w4 * t)),
+    ])
+
+
+@pytest.mark.parametrize("variant, offset, scale", [("74", 3.0, 1.0), ("75", 2.0, 1.0), ("74", 3.0, 0.5)])
+def test_sinusoid_disturbances_are_74_and_75(variant, offset, scale):
+    from sitl.disturbances import SinusoidDisturbance
+
+    dist = SinusoidDisturbance(variant, scale)
+    for t in (0.0, 1.3, 17.0, 52.5):
+        d_xi, d_eta = dist(t, 2)
+        assert d_xi.shape == d_eta.shape == (2, 3)
+        np.testing.assert_allclose(np.concatenate([d_xi[1], d_eta[1]]), scale * thesis_74(t, offset), atol=1e-12)
+
+
+def test_fan_gusts_blow_2_to_4_m_s_along_the_diagonal(params):
+    p = Plant(plant_config("realistic", {"disturbances": {"gusts": True}, "plant": {"seed": 7}}))
+    for _ in range(10):  # what the plant applies is the gust force of its step
+        p.step(np.zeros((1, 4)))
+        np.testing.assert_allclose(p.d_xi[0], params.Lambda_xi * p.gusts.wind, rtol=1e-12)
+        assert np.all(p.d_eta == 0.0)
+    speeds, forces = [], []
+    for _ in range(30000):  # 60 s of the gust process the plant uses
+        d_xi, _ = p.gusts.step(STEP, 1)
+        speeds.append(p.gusts.speed)
+        forces.append(d_xi[0])
+    speeds, forces = np.array(speeds), np.array(forces)
+    assert speeds.min() >= 2.0 and speeds.max() <= 4.0
+    assert 2.5 < speeds.mean() < 3.5 and speeds.std() > 0.2  # it gusts
+    np.testing.assert_allclose(forces[:, 0], forces[:, 1], rtol=1e-12)  # along the x-y diagonal
+    np.testing.assert_allclose(forces[:, 0], params.ax * np.sqrt(0.5) * speeds, rtol=1e-12)
+    assert np.all(forces[:, 2] == 0.0)

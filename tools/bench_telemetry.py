@@ -10,7 +10,7 @@ Part 2 (--realtime S): `qfc sitl --realtime` + `qfc fly --realtime` for S second
 --telemetry --gcs-port, and the companion's own latency line (pose received -> thrust sent) and missed
 deadlines. On a shared 2-core machine this is noisy: it shows the order of magnitude, not a budget.
 
-    python3 tools/bench_telemetry.py [--duration 20] [--realtime 15]
+    python3 tools/bench_telemetry.py [--duration 20] [--rounds 4] [--realtime 15]
 """
 
 from __future__ import annotations
@@ -140,6 +140,7 @@ def row(name: str, x: np.ndarray) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=20.0, help="sim seconds per in-process variant")
+    ap.add_argument("--rounds", type=int, default=4, help="interleaved rounds the duration is split into")
     ap.add_argument("--realtime", type=float, default=0.0, help="seconds of each real-time A/B flight (0: skip)")
     args = ap.parse_args()
 
@@ -148,13 +149,19 @@ def main() -> int:
         rec = Child(["record", f"{tmp}/bench.mcap", "--vehicle", "bench", "--zenoh-listen", endpoint], echo=False)
         try:
             rec.wait_for(re.compile(r"\[record\] recording"), 20)
-            results = {v: in_process(v, args.duration, endpoint) for v in ("none", "zenoh", "gcs", "both")}
+            # Rounds interleave the variants, so that a slow spell of a shared machine hits them all alike.
+            results: dict[str, dict[str, np.ndarray]] = {}
+            for _ in range(args.rounds):
+                for v in ("none", "zenoh", "gcs", "both"):
+                    got = in_process(v, args.duration / args.rounds, endpoint)
+                    prev = results.get(v)
+                    results[v] = got if prev is None else {k: np.concatenate([prev[k], got[k]]) for k in got}
         finally:
             rec.stop()
         summary = re.search(r"\[record\] .*: (\d+) samples", rec.output)
 
-    print(f"\nper-tick cost in us, helix47_gusts, {args.duration:g} s of sim time at 500 Hz "
-          f"({int(args.duration * 500)} ticks per variant)")
+    print(f"\nper-tick cost in us, helix47_gusts, {args.duration:g} s of sim time at 500 Hz per variant "
+          f"in {args.rounds} interleaved rounds")
     print(f"{'':<34}{'median':>9}{'mean':>9}{'p90':>9}{'p99':>9}{'max':>10}{'n':>8}")
     for v in ("zenoh", "gcs", "both"):
         print(row(f"taps, {v} (loop thread)", results[v]["tap"]))

@@ -147,7 +147,7 @@ class CompanionTelemetry:
             raise ValueError(f"{len(self.vehicles)} vehicle names for {stack.n} vehicles")
         self.companion = companion
         self.sink = sink or ZenohSink(settings)
-        self.queue = BackgroundQueue(self._publish, cfg.queue_length, name="qfc-telemetry-companion")
+        self.queue = BackgroundQueue(self._publish, cfg.queue_length, poll_s=0.01, name="qfc-telemetry-companion")
         self.state_clock = _Decimator(cfg.state_rate_hz)
         self.health_clock = _Decimator(cfg.health_rate_hz)
         self._getters = [g for *_, g in _LAYOUT]
@@ -276,7 +276,7 @@ class PlantTelemetry:
         self.key = keys.key(self.vehicle, "truth")
         self.sink = sink or ZenohSink(settings)
         self.sink.declare_alive(keys.plant_alive_key(self.vehicle))
-        self.queue = BackgroundQueue(self._publish, cfg.queue_length, name="qfc-telemetry-plant")
+        self.queue = BackgroundQueue(self._publish, cfg.queue_length, poll_s=0.01, name="qfc-telemetry-plant")
         self.clock = _Decimator(cfg.state_rate_hz)
         self.seq = 0
 

@@ -193,3 +193,18 @@ def test_bad_vehicle_on_the_command_line_is_one_line(capsys):
     assert main(["fly", "--telemetry", "--vehicle", "a*b", "--plant", "127.0.0.1:9", "--idle-timeout", "0.1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--vehicle" in err[0]
+
+
+def test_listen_endpoint_taken_is_one_line(capsys):
+    from qfc.telemetry.session import open_session
+    from tests.ground_support import tcp_endpoint
+
+    endpoint = tcp_endpoint()
+    holder = open_session(SessionSettings("peer", [endpoint], []))
+    try:
+        assert main(["fly", "--telemetry", "--zenoh-listen", endpoint, "--plant", "127.0.0.1:9",
+                     "--idle-timeout", "0.1"]) == 2
+    finally:
+        holder.close()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and endpoint in err[0] and "zenoh" in err[0], err

@@ -84,6 +84,7 @@ def attach_companion_telemetry(args, stack, companion) -> list[Callable[[], None
             print(f"[fly] GCS view on udp {gcs.address[0]}:{gcs.address[1]}", flush=True)
     except BaseException:
         close_all(closers)
+        companion.endpoint.close()  # the companion will not run: give its UDP port back
         raise
     return closers
 
@@ -94,7 +95,12 @@ def attach_plant_telemetry(args, server) -> list[Callable[[], None]]:
     from qfc.telemetry.publisher import PlantTelemetry
 
     cfg, settings = settings_from(args, "plant")
-    tele = PlantTelemetry(cfg, settings)
+    try:
+        tele = PlantTelemetry(cfg, settings)
+    except BaseException:
+        server.endpoint.close()
+        server.log.close()
+        raise
     server.after_step = tele.after_step
     print(f"[sitl] telemetry on zenoh ({settings.mode}, listen={settings.listen}, connect={settings.connect}) "
           f"under qfc/{cfg.vehicle}/truth", flush=True)

@@ -87,3 +87,25 @@ def test_every_key_at_its_rate_and_liveliness(children, plant, subscriber):
     assert "fd" not in got and "residuals" not in got  # no diagnoser in this flight
     assert got["mode"][-1][1]["diagnoser"] is None
     assert got["loop"][-1][1]["telemetry"]["dropped"] == 0
+
+
+def test_diagnoser_keys_from_a_flight_with_the_fault_diagnoser(children, plant, subscriber):
+    """fd_nominal flies the baseline with the reduced FT-SMO diagnoser: /residuals and /fd come with every
+    state sample (lockstep, so all of them), with the thresholds D (40). (3 s is before the diagnoser's
+    start time: the alarm path itself is tested in test_telemetry_publisher.py and test_gcs.py.)"""
+    endpoint, samples, alive, link = subscriber
+    zenoh_args = ["--telemetry", "--vehicle", "qtest", "--zenoh-connect", endpoint]
+    _, port = plant("--scenario", "fd_nominal", "--duration", "3", *zenoh_args)
+    fly = Child(["fly", "--scenario", "fd_nominal", "--duration", "3", "--plant", f"127.0.0.1:{port}", *zenoh_args,
+                 "--zenoh-listen", "tcp/127.0.0.1:0"], echo=False)
+    children.append(fly)
+    assert fly.wait(60) == 0, fly.output
+    assert wait_until(lambda: len(samples["fd"]) >= 300 and len(samples["residuals"]) >= 300, 5), \
+        {k: len(v) for k, v in samples.items()}
+    for name in ("state", "residuals", "fd"):
+        assert [d["seq"] for _, d in samples[name]] == list(range(300)), name
+    res = [d for _, d in samples["residuals"]]
+    assert all(len(d["thresholds"]) == 4 and min(d["thresholds"]) > 0 for d in res)
+    assert all(isinstance(d["detected"], bool) and len(d["alarms"]) == 4 for _, d in samples["fd"])
+    assert any(r != 0.0 for d in res for r in d["residuals"])  # real residuals, not a zero placeholder
+    assert samples["mode"][-1][1]["diagnoser"] == "reduced_ftsmo"

@@ -192,3 +192,23 @@ def test_thesis_lambda_can_blame_a_healthy_pair_with_two_sided_bounds(params):
     expected = 0.04 * params.Jz / (2 * params.K_tau) - 0.1 * params.mass / 2
     assert lam[0, 1] == pytest.approx(expected) and expected > 0
     assert lam_wc[0, 1] <= 1e-12  # exactly 0 here: d sits on the bounds the worst case takes
+
+
+def test_alarm_latch_primary_secondary_and_off():
+    from qfc.diagnosers.testfunction import AlarmLatch
+
+    latch = AlarmLatch(1, 2, primary=3, secondary=6, off=2)
+    yes, no = np.array([[True, False]]), np.array([[False, False]])
+    # Column 0: primary reason -> on after 3 samples. Column 1: secondary only -> on after 6.
+    outs = [latch.step(yes, np.array([[True, True]])).copy() for _ in range(6)]
+    assert [o[0, 0] for o in outs] == [False, False, True, True, True, True]
+    assert [o[0, 1] for o in outs] == [False] * 5 + [True]
+    # A secondary reason keeps a primary alarm on (no dropout when the residual's sign changes).
+    assert latch.step(no, np.array([[True, True]]))[0].tolist() == [True, True]
+    # Off after 2 samples without any reason.
+    assert latch.step(no, no)[0].tolist() == [True, True]
+    assert latch.step(no, no)[0].tolist() == [False, False]
+    # A secondary run shorter than 6 samples never raises it.
+    for _ in range(5):
+        assert not latch.step(no, np.array([[False, True]]))[0, 1]
+    assert not latch.step(no, no)[0, 1]

@@ -108,6 +108,15 @@ def isolate(mu: np.ndarray, D: np.ndarray, rho: np.ndarray, lam: np.ndarray) -> 
     return np.stack([a1, a2, a3, a4], axis=1)
 
 
+def primary_alarms(mu: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """The alarms that Algorithms 1 and 2 raise from the sign of one residual alone (line 1 -> A1 / A3,
+    line 5 -> A2 / A4), (N, 4) bool; the other alarms of :func:`isolate` come from rho and lambda (lines 2, 6, 9),
+    which combine several channels."""
+    th, ph = mu[:, THETA], mu[:, PHI]
+    return np.stack([th < -D[THETA], th > D[THETA], ph < -D[PHI], ph > D[PHI]], axis=1)
+
+
+
 @lru_cache(maxsize=8)
 def mixer_inverse(p: QBall2Params) -> np.ndarray:
     """M^-1 of the mixer (2)."""

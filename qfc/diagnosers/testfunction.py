@@ -58,3 +58,33 @@ class Persistence:
         self.output = np.where(flip, condition, self.output)
         self.count[flip] = 0
         return self.output
+
+
+class AlarmLatch:
+    """Persistence for the alarms A_i with two kinds of evidence (Ch. 3.8 and Remark 1).
+
+    An alarm switches on when its condition has held ``primary`` samples in a row with a primary reason
+    (Algorithm 1/2 lines 1 and 5: a residual's own sign), or ``secondary`` samples in a row with any reason
+    (also rho and lambda, lines 2, 6, 9, which combine channels whose observers converge at different speeds
+    after a fault step, so they can be wrong for about the window plus the convergence time); it switches off
+    when the condition has been false ``off`` samples in a row, so a secondary reason keeps a raised alarm up
+    while a residual changes sign.
+    """
+
+    def __init__(self, n_vehicles: int, channels: int, primary: int, secondary: int, off: int):
+        if min(primary, secondary, off) < 1:
+            raise ValueError("persistence must be >= 1 sample")
+        self.primary, self.secondary, self.off = primary, secondary, off
+        self.output = np.zeros((n_vehicles, channels), dtype=bool)
+        self.run_primary = np.zeros((n_vehicles, channels), dtype=np.int64)
+        self.run_any = np.zeros((n_vehicles, channels), dtype=np.int64)
+        self.run_false = np.zeros((n_vehicles, channels), dtype=np.int64)
+
+    def step(self, primary: np.ndarray, any_reason: np.ndarray) -> np.ndarray:
+        any_reason = any_reason | primary
+        self.run_primary = np.where(primary, self.run_primary + 1, 0)
+        self.run_any = np.where(any_reason, self.run_any + 1, 0)
+        self.run_false = np.where(any_reason, 0, self.run_false + 1)
+        on = (self.run_primary >= self.primary) | (self.run_any >= self.secondary)
+        self.output = np.where(self.output, self.run_false < self.off, on)
+        return self.output

@@ -132,6 +132,30 @@ def realtime(seconds: float, with_telemetry: bool) -> str:
         return m.group(0) if m else "no latency line:\n" + fly.output[-500:]
 
 
+def plant_hook(duration: float, endpoint: str) -> np.ndarray:
+    """PlantTelemetry.after_step's time per plant step (what the plant's loop pays), in us."""
+    from qfc.telemetry.publisher import PlantTelemetry
+    from qfc.telemetry.session import SessionSettings, TelemetryConfig
+    from sitl.plant import Plant, plant_config
+
+    cfg = plant_config("realistic", {"plant": {"duration": duration, "seed": 1}})
+    plant = Plant(cfg)
+    tcfg = TelemetryConfig.load()
+    tcfg.vehicle = "bench"
+    tele = PlantTelemetry(tcfg, SessionSettings("peer", [], [endpoint]))
+    time.sleep(0.5)
+    ns = []
+    try:
+        for _ in range(int(round(duration / cfg.step))):
+            plant.step(np.full((1, 4), 4.4))
+            t0 = time.perf_counter_ns()
+            tele.after_step(plant)
+            ns.append(time.perf_counter_ns() - t0)
+    finally:
+        tele.close()
+    return np.array(ns) / 1e3
+
+
 def row(name: str, x: np.ndarray) -> str:
     return (f"{name:<34}{np.median(x):>9.2f}{np.mean(x):>9.2f}{np.percentile(x, 90):>9.2f}"
             f"{np.percentile(x, 99):>9.2f}{x.max():>10.1f}{len(x):>8}")
@@ -156,6 +180,7 @@ def main() -> int:
                     got = in_process(v, args.duration / args.rounds, endpoint)
                     prev = results.get(v)
                     results[v] = got if prev is None else {k: np.concatenate([prev[k], got[k]]) for k in got}
+            plant_ns = plant_hook(args.duration, endpoint)
         finally:
             rec.stop()
         summary = re.search(r"\[record\] .*: (\d+) samples", rec.output)
@@ -167,6 +192,7 @@ def main() -> int:
         print(row(f"taps, {v} (loop thread)", results[v]["tap"]))
     for v in ("none", "zenoh", "gcs", "both"):
         print(row(f"FlightStack.step, taps={v}", results[v]["step"]))
+    print(row("plant: PlantTelemetry.after_step", plant_ns))
     print(f"the qfc record subscriber received {summary.group(1) if summary else '?'} samples")
     if args.realtime > 0:
         print(f"\nreal time, {args.realtime:g} s each, two processes (companion's own line):")

@@ -69,7 +69,7 @@ def test_batch_of_vehicles_equals_single_vehicles(params, variant):
             np.testing.assert_allclose(out.estimate.xi3[i], one.estimate.xi3[0], rtol=0, atol=1e-9)
             np.testing.assert_allclose(out.estimate.eta2[i], one.estimate.eta2[0], rtol=0, atol=1e-9)
     assert out.rotors.thrust.shape == (n, 4)
-    assert np.ptp(out.rotors.thrust[:, 0]) > 1e-3  # the vehicles really differ
+    assert np.ptp(out.rotors.thrust, axis=0).max() > 1e-3  # the vehicles really differ (rotor 1 may sit at 0 in all)
 
 
 @pytest.mark.parametrize("scenario, duration", [("helix47_gusts", 20.0), ("hover", 12.0)])

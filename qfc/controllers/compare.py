@@ -1,8 +1,9 @@
 """Comparative study of the tracking controllers (thesis 2.3.4, its [44]): ``qfc report compare``.
 
 Flies one scenario (default: helix (47), realistic profile, lab-fan gusts) with each controller of a comparison
-file (configs/compare/helix47.toml: per controller, a companion config and overrides) over n seeded trials with
-the in-process simulator (qfc.sim), and prints per controller:
+file (configs/compare/helix47.toml: per controller, a companion config and overrides; [compare.overrides] is
+merged into every controller that flies the scenario's companion) over n seeded trials with the in-process
+simulator (qfc.sim), and prints per controller:
 
 - min / mean / max after t_o of the trial-averaged RMS index (21) for x, y, z, the position norm and psi:
   the index functions F_i(t) of the n_t trials are averaged sample-wise first, F_bar(t) = (1/n_t) sum F_i(t),
@@ -24,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from qfc.config import CONFIG_DIR, ConfigError, Section, load_toml, resolve
+from qfc.config import CONFIG_DIR, ConfigError, Section, load_toml, merge, resolve
 from qfc.metrics import AXES, rms_index, tracking_errors
 
 DEFAULT_SPEC = "helix47"
@@ -54,7 +55,8 @@ def load_spec(name: str | Path = DEFAULT_SPEC) -> CompareSpec:
     root = Section(raw, str(path))
     root.check_known({"compare", "controllers"})
     c = root.sub("compare")
-    c.check_known({"scenario", "trials", "t0", "window"})
+    c.check_known({"scenario", "trials", "t0", "window", "overrides"})
+    shared = c.sub("overrides").table  # merged into every entry that flies the scenario's companion
     ctl = root.sub("controllers")
     if not ctl.table:
         raise ctl._fail("controllers", "needs at least one [controllers.NAME] table")
@@ -62,8 +64,10 @@ def load_spec(name: str | Path = DEFAULT_SPEC) -> CompareSpec:
     for key in ctl.table:
         e = ctl.sub(key)
         overrides = {k: v for k, v in e.table.items() if k not in ("companion", "label")}
-        entries.append(ControllerEntry(key, e.string("companion", None) if "companion" in e.table else None,
-                                       overrides, e.string("label", key)))
+        companion = e.string("companion", None) if "companion" in e.table else None
+        if companion is None:
+            overrides = merge(shared, overrides)
+        entries.append(ControllerEntry(key, companion, overrides, e.string("label", key)))
     return CompareSpec(c.string("scenario", "helix47_gusts"), c.integer("trials", 5, lo=1),
                        c.number("t0", 5.0, lo=0.0), c.number("window", 2.0, lo=0.0, lo_open=True), entries,
                        str(path))

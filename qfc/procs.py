@@ -5,6 +5,7 @@ Every child is stopped on the way out (SIGTERM, then SIGKILL), also on Ctrl-C an
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
@@ -24,6 +25,7 @@ class Child:
         self.proc = subprocess.Popen(self.args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                      bufsize=1)
         self.lines: list[str] = []
+        self.cpu_seconds: float | None = None  # user + system time, once reaped by wait()
         self.prefix = prefix
         self.echo = echo
         self._seen = threading.Condition()
@@ -58,9 +60,20 @@ class Child:
                 self._seen.wait(min(left, 0.2))
 
     def wait(self, timeout: float | None = None) -> int:
-        rc = self.proc.wait(timeout)
+        """Reap the child (also its CPU seconds, ``cpu_seconds``); raises TimeoutExpired like Popen.wait."""
+        if self.proc.returncode is None:
+            deadline = None if timeout is None else time.monotonic() + timeout
+            while True:
+                pid, status, usage = os.wait4(self.proc.pid, 0 if deadline is None else os.WNOHANG)
+                if pid == self.proc.pid:
+                    self.proc.returncode = os.waitstatus_to_exitcode(status)
+                    self.cpu_seconds = usage.ru_utime + usage.ru_stime
+                    break
+                if time.monotonic() > deadline:
+                    raise subprocess.TimeoutExpired(self.args, timeout)
+                time.sleep(0.01)
         self._reader.join(2.0)
-        return rc
+        return self.proc.returncode
 
     def stop(self, grace: float = 3.0) -> None:
         if self.proc.poll() is None:

@@ -19,17 +19,10 @@ import sys
 import time
 from pathlib import Path
 
-from qfc.config import ConfigError
+from qfc.config import ConfigError, parse_address
 
 DEFAULT_PORT = 14560
 
-
-def _address(text: str) -> tuple[str, int]:
-    host, _, port = text.rpartition(":")
-    try:
-        return (host or "127.0.0.1", int(port))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}") from None
 
 
 def _add_scenario(p: argparse.ArgumentParser) -> None:
@@ -78,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="companion config in configs/companion/ (default: the scenario's, "
                                     "else default)")
     p.add_argument("--trajectory", help="trajectory type, overriding the config (see `qfc modules`)")
-    p.add_argument("--plant", type=_address, default=("127.0.0.1", DEFAULT_PORT),
+    p.add_argument("--plant", type=parse_address, default=("127.0.0.1", DEFAULT_PORT),
                    help=f"plant address HOST:PORT (default 127.0.0.1:{DEFAULT_PORT})")
     p.add_argument("--port", type=int, default=0, help="local UDP port (default: any free one)")
     p.add_argument("--realtime", action="store_true", help="real-time mode (the plant steps on the wall clock)")
@@ -100,7 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
         "`off` fails a whole rotor (MAV_CMD_INJECT_FAILURE), `clear` removes every fault. Prints what the "
         "plant acknowledged; exits 1 if it refused, 2 if nothing answered."))
     link = argparse.ArgumentParser(add_help=False)
-    link.add_argument("--plant", type=_address, default=("127.0.0.1", DEFAULT_PORT),
+    link.add_argument("--plant", type=parse_address, default=("127.0.0.1", DEFAULT_PORT),
                       help=f"plant address HOST:PORT (default 127.0.0.1:{DEFAULT_PORT})")
     link.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for each answer (default 2)")
     isub = p.add_subparsers(dest="fault", required=True, metavar="FAULT")

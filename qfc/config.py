@@ -5,9 +5,11 @@ A bad config gives one line that names the file, the key and the problem, as a :
 
 from __future__ import annotations
 
+import argparse
 import math
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +20,15 @@ _MISSING = object()
 
 class ConfigError(ValueError):
     """A configuration value is missing, of the wrong type or out of range."""
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` (or ``:PORT`` for 127.0.0.1) from the command line."""
+    host, _, port = text.rpartition(":")
+    try:
+        return (host or "127.0.0.1", int(port))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}") from None
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
@@ -64,6 +75,17 @@ class Section:
 
     def _fail(self, key: str, problem: str) -> ConfigError:
         return ConfigError(f"{self.where} {key}: {problem}")
+
+    @contextmanager
+    def refusals(self, key: str) -> Iterator[None]:
+        """Turn a module constructor's ValueError (e.g. gains that do not stabilize) into a ConfigError that
+        names ``key``; a ConfigError passes through unchanged."""
+        try:
+            yield
+        except ConfigError:
+            raise
+        except ValueError as exc:
+            raise self._fail(key, str(exc)) from None
 
     def sub(self, key: str) -> Section:
         value = self.table.get(key, {})

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from qfc.config import ConfigError, Section
+from qfc.config import Section
 from qfc.controllers.position import REFERENCE_KEYS, ReferenceAngleDerivatives, attitude_reference
 from qfc.messages import AttitudeReference, Measurement, Reference, StateEstimate
 from qfc.model import QBall2Params, w_eta
@@ -57,13 +57,9 @@ class AEMPosition:
     @classmethod
     def from_config(cls, s: Section, params: QBall2Params, n: int, dt: float) -> AEMPosition:
         s.check_known({"type", "K", "max_tilt_deg"} | REFERENCE_KEYS)
-        try:
+        with s.refusals("K"):
             return cls(params, n, gain_matrix(s, "K"), np.deg2rad(s.number("max_tilt_deg", 20.0, lo=1.0, hi=60.0)),
                        ReferenceAngleDerivatives.from_config(s, n))
-        except ValueError as exc:
-            if isinstance(exc, ConfigError):
-                raise
-            raise ConfigError(f"{s.where} K: {exc}") from None
 
     def step(self, ref: Reference, est: StateEstimate, meas: Measurement, dt: float) -> AttitudeReference:
         e_hat = np.concatenate([est.xi1 - ref.position, est.xi2 - ref.velocity], axis=1)
@@ -81,12 +77,8 @@ class AEMAttitude:
     @classmethod
     def from_config(cls, s: Section, params: QBall2Params, n: int, dt: float) -> AEMAttitude:
         s.check_known({"type", "K"})
-        try:
+        with s.refusals("K"):
             return cls(params, gain_matrix(s, "K"))
-        except ValueError as exc:
-            if isinstance(exc, ConfigError):
-                raise
-            raise ConfigError(f"{s.where} K: {exc}") from None
 
     def step(self, ref: AttitudeReference, est: StateEstimate, meas: Measurement, dt: float) -> np.ndarray:
         p = self.p

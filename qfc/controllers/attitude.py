@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from qfc.config import ConfigError, Section
+from qfc.config import Section
 from qfc.messages import AttitudeReference, Measurement, StateEstimate
 from qfc.model import QBall2Params, w_eta
 from qfc.observers.hosm import spow
@@ -167,12 +167,8 @@ class AttitudeController:
     def from_config(cls, s: Section, params: QBall2Params, n: int, dt: float) -> AttitudeController:
         name = s.string("type")
         s.check_known({"type", "zeta", "gain_set", "gains", "k1"})
-        try:
+        with s.refusals("gains"):
             return cls(params, LAWS[name](law_gains(name, s), n))
-        except ValueError as exc:
-            if isinstance(exc, ConfigError):
-                raise
-            raise ConfigError(f"{s.where} gains: {exc}") from None
 
     def step(self, ref: AttitudeReference, est: StateEstimate, meas: Measurement, dt: float) -> np.ndarray:
         p = self.p

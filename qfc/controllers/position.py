@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from qfc.config import ConfigError, Section
+from qfc.config import Section
 from qfc.messages import AttitudeReference, Measurement, Reference, StateEstimate
 from qfc.model import QBall2Params
 from qfc.observers.hosm import DISCRETIZATIONS, SecondOrderDifferentiator, levant_gains
@@ -177,7 +177,7 @@ class PositionPID:
     @classmethod
     def from_config(cls, s: Section, params: QBall2Params, n: int, dt: float) -> PositionPID:
         s.check_known({"type", "ki", "kp", "kd", "max_tilt_deg", "integral_limit"} | REFERENCE_KEYS)
-        try:
+        with s.refusals("ki/kp/kd"):
             return cls(
                 params, n,
                 s.vector("ki", 3, lo=0.0), s.vector("kp", 3, lo=0.0), s.vector("kd", 3, lo=0.0),
@@ -185,10 +185,6 @@ class PositionPID:
                 s.number("integral_limit", 0.5, lo=0.0),
                 ReferenceAngleDerivatives.from_config(s, n),
             )
-        except ValueError as exc:
-            if isinstance(exc, ConfigError):
-                raise
-            raise ConfigError(f"{s.where} ki/kp/kd: {exc}") from None
 
     def step(self, ref: Reference, est: StateEstimate, meas: Measurement, dt: float) -> AttitudeReference:
         p = self.p

@@ -8,16 +8,9 @@ import argparse
 from collections.abc import Callable
 from pathlib import Path
 
+from qfc.config import parse_address
 from qfc.telemetry.router import DEFAULT_ROUTER_ENDPOINT
 from qfc.telemetry.session import DEFAULT_COMPANION_ENDPOINT, MODES, SessionSettings, TelemetryConfig
-
-
-def _address(text: str) -> tuple[str, int]:
-    host, _, port = text.rpartition(":")
-    try:
-        return (host or "127.0.0.1", int(port))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}") from None
 
 
 def _zenoh_options(p: argparse.ArgumentParser, listen: bool = True) -> None:
@@ -45,7 +38,7 @@ def add_telemetry_options(p: argparse.ArgumentParser, role: str) -> None:
         g.add_argument("--gcs-port", type=int, metavar="PORT",
                        help="serve a MAVLink GCS view on this UDP port of 127.0.0.1 (0 = any free one; default "
                             "off): HEARTBEAT, SYS_STATUS, ATTITUDE, LOCAL_POSITION_NED, STATUSTEXT")
-        g.add_argument("--gcs-target", type=_address, action="append", metavar="HOST:PORT",
+        g.add_argument("--gcs-target", type=parse_address, action="append", metavar="HOST:PORT",
                        help="also push the GCS view to this address (e.g. QGroundControl on 127.0.0.1:14550)")
         g.add_argument("--gcs-rate", type=float, default=20.0, help="ATTITUDE/LOCAL_POSITION_NED rate (Hz)")
 

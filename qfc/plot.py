@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from qfc.figures import pyplot, save_figure
 from qfc.metrics import format_table, index_table
 from qfc.record import read_recording
 
@@ -52,10 +53,7 @@ def tracking_errors(samples: dict[str, list[dict[str, Any]]]) -> tuple[np.ndarra
 
 
 def run_plot(recording: Path, out: Path | None = None, t0: float = 5.0) -> int:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     samples, meta = read_recording(recording)
     out = out or recording.with_name(recording.stem + "-plots")
@@ -63,11 +61,7 @@ def run_plot(recording: Path, out: Path | None = None, t0: float = 5.0) -> int:
     written: list[Path] = []
 
     def save(fig, name: str) -> None:
-        fig.tight_layout()
-        path = out / name
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        written.append(path)
+        written.append(save_figure(fig, out / name))
 
     ts, pos = _series(samples.get("state", []), "position")
     tr, ref = _series(samples.get("reference", []), "position")

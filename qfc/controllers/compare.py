@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from qfc.config import CONFIG_DIR, ConfigError, Section, load_toml, merge, resolve
+from qfc.figures import pyplot, save_figure
 from qfc.metrics import AXES, rms_index, tracking_errors
 
 DEFAULT_SPEC = "helix47"
@@ -182,10 +183,7 @@ def format_tables(results: list[ControllerResult], spec: CompareSpec, n_trials: 
 
 
 def save_plots(results: list[ControllerResult], out: Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     out.mkdir(parents=True, exist_ok=True)
     files = []
@@ -202,7 +200,7 @@ def save_plots(results: list[ControllerResult], out: Path) -> list[Path]:
     axes[0].legend(ncol=4, fontsize=8)
     axes[-1].set_xlabel("t (s)")
     fig.suptitle("Position and yaw vs reference (mean over trials)")
-    files.append(_save(fig, out / "position.png"))
+    files.append(save_figure(fig, out / "position.png"))
 
     fig, axes = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
     for i, label in enumerate(("roll phi (deg)", "pitch theta (deg)")):
@@ -213,7 +211,7 @@ def save_plots(results: list[ControllerResult], out: Path) -> list[Path]:
     axes[0].legend(ncol=4, fontsize=8)
     axes[-1].set_xlabel("t (s)")
     fig.suptitle("Roll and pitch (mean over trials)")
-    files.append(_save(fig, out / "angles.png"))
+    files.append(save_figure(fig, out / "angles.png"))
 
     fig, axes = plt.subplots(len(results), 1, figsize=(10, 2.2 * len(results)), sharex=True, squeeze=False)
     for ax, r in zip(axes[:, 0], results, strict=True):
@@ -223,7 +221,7 @@ def save_plots(results: list[ControllerResult], out: Path) -> list[Path]:
     axes[0, 0].legend(ncol=4, fontsize=8)
     axes[-1, 0].set_xlabel("t (s)")
     fig.suptitle("Thrust commands (first trial)")
-    files.append(_save(fig, out / "thrusts.png"))
+    files.append(save_figure(fig, out / "thrusts.png"))
 
     fig, axes = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
     for i, (axis, label) in enumerate((("xi", "||e_xi|| RMS index (m)"), ("psi", "e_psi RMS index (rad)"))):
@@ -233,17 +231,8 @@ def save_plots(results: list[ControllerResult], out: Path) -> list[Path]:
     axes[0].legend(ncol=4, fontsize=8)
     axes[-1].set_xlabel("t (s)")
     fig.suptitle("RMS index (21), averaged over trials (20)")
-    files.append(_save(fig, out / "rms_index.png"))
+    files.append(save_figure(fig, out / "rms_index.png"))
     return files
-
-
-def _save(fig, path: Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
 
 
 def add_compare_parser(rsub) -> None:

@@ -14,6 +14,7 @@ import numpy as np  # noqa: E402
 from qfc.diagnosers.bounds import Calibration  # noqa: E402
 from qfc.diagnosers.campaign import Flight  # noqa: E402
 from qfc.diagnosers.reduced_ftsmo import CHANNELS  # noqa: E402
+from qfc.figures import save_figure  # noqa: E402
 from qfc.metrics import rms_index  # noqa: E402
 
 STRIDE = 10  # plot every 10th sample (20 ms)
@@ -52,7 +53,7 @@ def save_figures(flights: list[Flight], cal: Calibration, folder: Path, title: s
         ax.set_ylabel(f"mu(chi_{CHANNELS[c]})")
     axes[0].set_title(f"Fig. 13: filtered residuals, +-D (red), bounds (41) (blue); {title}")
     axes[-1].set_xlabel("t [s]")
-    paths.append(_save(fig, folder / "fig13_residuals.png"))
+    paths.append(save_figure(fig, folder / "fig13_residuals.png"))
 
     fig, axes = plt.subplots(2, 1, sharex=True, figsize=(9, 5))
     _shade(axes[0], f0)
@@ -65,7 +66,7 @@ def save_figures(flights: list[Flight], cal: Calibration, folder: Path, title: s
     _curves(axes[1], t, [f.detected[:n].astype(float) for f in flights], "fraction of seeds")
     axes[1].set_ylabel("detected")
     axes[1].set_xlabel("t [s]")
-    paths.append(_save(fig, folder / "fig14_detection.png"))
+    paths.append(save_figure(fig, folder / "fig14_detection.png"))
 
     fig, axes = plt.subplots(4, 1, sharex=True, figsize=(9, 8))
     for i, ax in enumerate(axes):
@@ -75,7 +76,7 @@ def save_figures(flights: list[Flight], cal: Calibration, folder: Path, title: s
         ax.set_ylim(-0.1, 1.1)
     axes[0].set_title(f"Fig. 15: fault isolation (Algorithms 1, 2), truth shaded; {title}")
     axes[-1].set_xlabel("t [s]")
-    paths.append(_save(fig, folder / "fig15_isolation.png"))
+    paths.append(save_figure(fig, folder / "fig15_isolation.png"))
 
     faulty = [i for i in range(4) if np.any(f0.gamma[:n, i] > 0)]
     for i in faulty:
@@ -86,7 +87,7 @@ def save_figures(flights: list[Flight], cal: Calibration, folder: Path, title: s
         ax.set_xlabel("t [s]")
         ax.legend(loc="upper left")
         ax.set_title(f"Figs. 16-17: fault identification, rotor {i + 1}; {title}")
-        paths.append(_save(fig, folder / f"fig16-17_identification_rotor{i + 1}.png"))
+        paths.append(save_figure(fig, folder / f"fig16-17_identification_rotor{i + 1}.png"))
 
     if faulty:
         fig, axes = plt.subplots(len(faulty), 1, sharex=True, figsize=(9, 2.5 * len(faulty)), squeeze=False)
@@ -96,12 +97,7 @@ def save_figures(flights: list[Flight], cal: Calibration, folder: Path, title: s
             ax.set_ylabel(f"e_{i + 1},RMS")
         axes[0, 0].set_title(f"Fig. 18: LOE error index (48), DeltaT = 1 s; {title}")
         axes[-1, 0].set_xlabel("t [s]")
-        paths.append(_save(fig, folder / "fig18_loe_error.png"))
+        paths.append(save_figure(fig, folder / "fig18_loe_error.png"))
     return paths
 
 
-def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path

@@ -174,7 +174,6 @@ class Companion:
         # Callables that get every other message the plant sends (STATUSTEXT, HEARTBEAT...); must not block.
         self.message_taps: list[Callable[[mavlink2.MAVLink_message], None]] = []
         self.last_time_usec: int | None = None
-        self.last_answer: mavlink2.MAVLink_message | None = None
         self.last_sent: float | None = None
         self.recent_answers: dict[int, mavlink2.MAVLink_message] = {}  # by pose time, for a plant's resend
         self.armed = False
@@ -213,13 +212,13 @@ class Companion:
         record = self.stack.step(meas)
         self.armed = True
         fraction = np.minimum(np.maximum(record.rotors.thrust[0] / self.stack.p.T_max, 0.0), 1.0)
-        self.last_answer = wire.actuator_message(pose.time_usec, fraction, True, self.lockstep)
-        self.recent_answers[pose.time_usec] = self.last_answer
+        answer = wire.actuator_message(pose.time_usec, fraction, True, self.lockstep)
+        self.recent_answers[pose.time_usec] = answer
         if len(self.recent_answers) > RESEND_WINDOW:
             del self.recent_answers[next(iter(self.recent_answers))]
         if self.last_sent is not None:
             self.stats.waits.append(received - self.last_sent)
-        self.endpoint.send(self.last_answer)
+        self.endpoint.send(answer)
         self.last_sent = time.perf_counter()
         self.stats.record(self.last_sent - received)
         for tap in self.taps:

@@ -8,7 +8,7 @@ import pytest
 
 from qfc.diagnosers import isolation as iso
 from qfc.diagnosers.isolation import DisturbanceBounds
-from qfc.diagnosers.testfunction import MovingAverage, Persistence
+from qfc.diagnosers.testfunction import MovingAverage, Persistence, Trend
 from qfc.model import mixer_matrix
 
 # Bounds per channel (z, phi, theta, psi): D = (0.1, 0.2, 0.3, 0.05).
@@ -194,21 +194,68 @@ def test_thesis_lambda_can_blame_a_healthy_pair_with_two_sided_bounds(params):
     assert lam_wc[0, 1] <= 1e-12  # exactly 0 here: d sits on the bounds the worst case takes
 
 
-def test_alarm_latch_primary_secondary_and_off():
-    from qfc.diagnosers.testfunction import AlarmLatch
+def test_confirm_needs_rho_for_the_rotor_a_sign_names():
+    # Lines 1 and 5 name a rotor by the residual's sign; with ``confirm`` (the worst-case tests) that rotor's
+    # rho must be positive too, so an overshoot of the residual while the observers settle names nobody.
+    mu = np.array([-1.0, 1.0, -1.0, 1.0])
+    rho_neg = np.array([1.0, 1.0, -1.0, 1.0])
+    rho_pos = np.array([-1.0, 1.0, -1.0, -1.0])
+    lam = np.zeros(4)
+    a_neg, a_pos = iso.algorithm_pair(mu, 0.5, rho_neg, rho_pos, lam)
+    assert a_neg.tolist() == [True, True, True, True] and a_pos.tolist() == [False, True, False, True]
+    a_neg, a_pos = iso.algorithm_pair(mu, 0.5, rho_neg, rho_pos, lam, confirm=True)
+    assert a_neg.tolist() == [True, True, False, True]  # line 1 needs rho_neg > 0; line 6 as before
+    assert a_pos.tolist() == [False, True, False, False]  # line 5 needs rho_pos > 0
 
-    latch = AlarmLatch(1, 2, primary=3, secondary=6, off=2)
-    yes, no = np.array([[True, False]]), np.array([[False, False]])
-    # Column 0: primary reason -> on after 3 samples. Column 1: secondary only -> on after 6.
-    outs = [latch.step(yes, np.array([[True, True]])).copy() for _ in range(6)]
-    assert [o[0, 0] for o in outs] == [False, False, True, True, True, True]
-    assert [o[0, 1] for o in outs] == [False] * 5 + [True]
-    # A secondary reason keeps a primary alarm on (no dropout when the residual's sign changes).
-    assert latch.step(no, np.array([[True, True]]))[0].tolist() == [True, True]
-    # Off after 2 samples without any reason.
-    assert latch.step(no, no)[0].tolist() == [True, True]
-    assert latch.step(no, no)[0].tolist() == [False, False]
-    # A secondary run shorter than 6 samples never raises it.
-    for _ in range(5):
-        assert not latch.step(no, np.array([[False, True]]))[0, 1]
-    assert not latch.step(no, no)[0, 1]
+
+def test_trend_is_the_change_over_the_horizon():
+    tr = Trend(1, 1, 3)
+    out = [float(tr.step(np.array([[x]]))[0, 0]) for x in [1.0, 2.0, 4.0, 7.0, 11.0, 16.0]]
+    assert out == [0.0, 1.0, 3.0, 6.0, 9.0, 12.0]  # x(t) - x(t - 3), the first sample standing in before
+
+
+def test_allowances_only_lower_rho_and_lambda(params):
+    # The trend and the model uncertainty widen what the residuals leave open: they can withhold an alarm,
+    # never raise one, and with neither the test is the plain worst case.
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        f = rng.uniform(0.0, 1.5, 4) * (rng.uniform(size=4) < 0.5)
+        mu = residuals_76(params, f, rng.uniform(BOUNDS.lower, BOUNDS.upper))
+        trend = rng.normal(0.0, 0.3, (1, 4))
+        cc = np.ones(1)
+        plain = iso.rho_lambda_worst_case(mu, BOUNDS, cc, params)
+        same = iso.rho_lambda_worst_case(mu, BOUNDS, cc, params, np.zeros((1, 4)), 0.0)
+        wide = iso.rho_lambda_worst_case(mu, BOUNDS, cc, params, trend, 0.05)
+        for a, b, c in zip(plain, same, wide, strict=True):
+            assert np.allclose(a, b)
+            assert np.all(c <= a + 1e-12)
+
+
+def test_trend_covers_a_lagging_yaw_residual(params):
+    # Rotor 1 faulty: z, phi, theta residuals have converged, yaw is at 40 % of its step and still moving
+    # (it lags 0.2-0.3 s in flight). The plain worst case blames the healthy pair 3, 4 (lambda_2 > 0, line 9
+    # of Algorithm 2); with the yaw channel allowed to reach where its trend heads, it does not.
+    f = np.array([1.5, 0.0, 0.0, 0.0])
+    final = residuals_76(params, f, np.zeros(4))
+    lagging = final.copy()
+    lagging[0, 3] *= 0.4
+    trend = np.zeros((1, 4))
+    trend[0, 3] = 0.6 * final[0, 3]
+    _, lam_plain = iso.rho_lambda_worst_case(lagging, BOUNDS, np.ones(1), params)
+    rho, lam = iso.rho_lambda_worst_case(lagging, BOUNDS, np.ones(1), params, trend)
+    assert lam_plain[0, 1] > 0
+    assert lam[0, 1] <= 0 and np.all(rho[0, 1:] <= 0)
+    assert rho[0, 0] > 0  # rotor 1 is still isolated
+
+
+def test_model_uncertainty_covers_a_weaker_signature(params):
+    # Rotors 1, 2 faulty and their yaw signature 10 % weaker than the model's K_tau/Jz: plain worst case blames
+    # the healthy pair 3, 4 (the error outgrows these wide bounds at 4 N per rotor); a relative uncertainty of
+    # the signature of 12 % does not.
+    f = np.array([4.0, 4.0, 0.0, 0.0])
+    mu = residuals_76(params, f, np.zeros(4))
+    mu[0, 3] *= 0.90
+    _, lam_plain = iso.rho_lambda_worst_case(mu, BOUNDS, np.ones(1), params)
+    rho, lam = iso.rho_lambda_worst_case(mu, BOUNDS, np.ones(1), params, None, 0.12)
+    assert lam_plain[0, 1] > 0
+    assert lam[0, 1] <= 0 and np.all(rho[0, :2] > 0)

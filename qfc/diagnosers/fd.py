@@ -3,13 +3,12 @@
 ``reduced_ftsmo`` (:class:`FaultDiagnoser`), every tick:
   1. residuals chi3 (38) from the reduced FT-SMO (37) fed with the expected rotor thrusts T;
   2. test function mu(chi3), the moving average over ``window`` s (Ch. 3.8);
-  3. detection (40), disturbance approximations sigma (42), rho and lambda (43), isolation by
-     Algorithms 1 and 2; the detection flag and each alarm A_i change only after their condition has held
-     ``persistence`` samples (Ch. 3.8: 100 samples, 0.2 s); an alarm raised only by rho or lambda (lines 2, 6,
-     9: they combine channels) needs ``secondary_persistence`` s (default 2 s). Measured: after a fault starts
-     or ends the channels' observers converge at different speeds (Remark 1) and rho / lambda of a healthy
-     rotor are positive for up to 1.3 s (lambda_2 at rotor 1 and 2 onsets and ends on fd_thesis, rho_2 at the
-     end of a rotor 1 fault); the price is a slower isolation of a second fault in a pair that has one;
+  3. detection (40), disturbance approximations sigma (42), isolation by Algorithms 1 and 2 on the
+     worst-case tests of qfc.diagnosers.isolation.rho_lambda_worst_case (rho, lambda over the bounds (41),
+     the residuals' trend over ``trend_horizon`` s and a relative ``model_uncertainty`` of the fault
+     signature; a rotor that lines 1 and 5 name by a residual's sign must pass its rho test too;
+     ``isolation_test = "thesis"``: (43) as printed, sign alone); the detection flag and each alarm A_i change
+     only after their condition has held ``persistence`` samples (Ch. 3.8: 100 samples, 0.2 s);
   4. identification (45) f_hat = A M^-1 zeta^-1 (sigma - mu(chi3)) with the persistent alarms A, and the LOE
      estimate gamma_hat_i = f_hat_i / T_i (Ch. 3.7) with T_i averaged over the same window as the residuals
      (so both refer to the same interval), clipped to [0, 1]; where T_i < ``min_thrust`` the last estimate is
@@ -31,15 +30,14 @@ from qfc.diagnosers import isolation as iso
 from qfc.diagnosers.bounds import Calibration, check_settings, load_calibration
 from qfc.diagnosers.isolation import ISOLATION_TESTS
 from qfc.diagnosers.reduced_ftsmo import ReducedFTSMO
-from qfc.diagnosers.testfunction import AlarmLatch, MovingAverage, Persistence
+from qfc.diagnosers.testfunction import MovingAverage, Persistence, Trend
 from qfc.messages import Diagnosis, Measurement, StateEstimate
 from qfc.model import QBall2Params
 from qfc.observers.hosm import DISCRETIZATIONS, LEVANT_RECURSIVE
 from qfc.registry import register
 
 KEYS = {"type", "bounds", "delta", "recursive_coefficients", "discretization", "window", "persistence",
-        "start_time", "min_thrust", "isolation_test",
-        "secondary_persistence"}
+        "start_time", "min_thrust", "isolation_test", "trend_horizon", "model_uncertainty"}
 
 
 def read_settings(s: Section) -> dict[str, Any]:
@@ -53,7 +51,11 @@ def read_settings(s: Section) -> dict[str, Any]:
         "window": s.number("window", 1.0, lo=0.0, lo_open=True),
         "start_time": s.number("start_time", 5.0, lo=0.0),
         "persistence": s.integer("persistence", 100, lo=1),
-        "secondary_persistence": s.number("secondary_persistence", 2.0, lo=0.0, lo_open=True),
+        # Measured on fd_thesis (docstring of rho_lambda_worst_case): the yaw residual reaches half its step
+        # 0.18-0.29 s after the heave residual; steady model error up to 3.9 % of the signature, times 1.5
+        # (the calibration margin of the bounds).
+        "trend_horizon": s.number("trend_horizon", 0.3, lo=0.0),
+        "model_uncertainty": s.number("model_uncertainty", 0.06, lo=0.0, hi=0.5),
         "min_thrust": s.number("min_thrust", 0.2, lo=0.0, lo_open=True),
         "isolation_test": s.string("isolation_test", "worst_case", choices=ISOLATION_TESTS),
     }
@@ -103,9 +105,10 @@ class FaultDiagnoser(ResidualMonitor):
         self.bounds = calibration.bounds
         self.D = calibration.bounds.D
         self.detection = Persistence(n_vehicles, 1, settings["persistence"])
-        self.alarms = AlarmLatch(n_vehicles, 4, settings["persistence"],
-                                 max(settings["persistence"], int(round(settings["secondary_persistence"] / dt))),
-                                 settings["persistence"])
+        self.alarms = Persistence(n_vehicles, 4, settings["persistence"])
+        horizon = int(round(settings["trend_horizon"] / dt))
+        self.trend = Trend(n_vehicles, 4, horizon) if horizon >= 1 else None
+        self.model_uncertainty = settings["model_uncertainty"]
         self.min_thrust = settings["min_thrust"]
         self.isolation_test = settings["isolation_test"]
         self.loe_estimate = np.zeros((n_vehicles, 4))
@@ -123,16 +126,17 @@ class FaultDiagnoser(ResidualMonitor):
         cc = np.cos(meas.eta1[:, 0]) * np.cos(meas.eta1[:, 1])
         sig = iso.sigma(mu, self.bounds)
         rho, lam = iso.rho_lambda(mu, sig, self.D, cc, self.p)
+        trend = self.trend.step(mu) if self.trend is not None else None
         if self.isolation_test == "worst_case":
-            rho_test, lam_test = iso.rho_lambda_worst_case(mu, self.bounds, cc, self.p)
+            rho_test, lam_test = iso.rho_lambda_worst_case(mu, self.bounds, cc, self.p, trend,
+                                                           self.model_uncertainty)
         else:
             rho_test, lam_test = rho, lam
         detected_now = iso.detect(mu, self.D) & active
-        alarms_now = iso.isolate(mu, self.D, rho_test, lam_test) & detected_now[:, None]
-        # What a residual's own sign says (lines 1, 5); rho and lambda (lines 2, 6, 9) are secondary evidence.
-        direct_now = iso.primary_alarms(mu, self.D) & alarms_now
+        confirm = self.isolation_test == "worst_case"
+        alarms_now = iso.isolate(mu, self.D, rho_test, lam_test, confirm) & detected_now[:, None]
         detected = self.detection.step(detected_now[:, None])[:, 0].copy()
-        alarms = self.alarms.step(direct_now, alarms_now).copy()
+        alarms = self.alarms.step(alarms_now).copy()
         # (45): rho_i of (43) is row i of M^-1 zeta^-1 (sigma - mu) (tests/test_fd_isolation.py checks
         # iso.identify against it), so f_hat = A rho without forming the matrix every tick.
         f_hat = np.where(alarms, rho, 0.0)

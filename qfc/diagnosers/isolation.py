@@ -82,7 +82,7 @@ def rho_lambda(mu: np.ndarray, sig: np.ndarray, D: np.ndarray, cc: np.ndarray,
 
 
 def algorithm_pair(mu_n: np.ndarray, D_n: float, rho_neg: np.ndarray, rho_pos: np.ndarray,
-                   lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                   lam: np.ndarray, confirm: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Algorithm 1 (rotors 1, 2 on chi_theta) or 2 (rotors 3, 4 on chi_phi) for one pair, (N,) each.
 
     ``rho_neg`` belongs to the rotor that drives the residual negative (rotor 1 for theta, 3 for phi) and
@@ -91,30 +91,24 @@ def algorithm_pair(mu_n: np.ndarray, D_n: float, rho_neg: np.ndarray, rho_pos: n
       line 5:  |mu| > D and mu > 0 -> A_pos = 1, A_neg = (rho_neg > 0)      (lines 6, 7)
       line 9:  |mu| < D and lam > 0 -> A_neg = A_pos = 1
       line 10: otherwise A_neg = A_pos = 0
+    ``confirm``: the rotor that lines 1 and 5 name from the residual's sign must also have rho > 0 (with the
+    worst-case tests: no admissible disturbance explains the other channels with that rotor healthy). A
+    residual that overshoots its bound while an observer settles after a fault ends then names no rotor.
     """
     big = np.abs(mu_n) > D_n
     neg = big & (mu_n < 0)
     pos = big & (mu_n > 0)
     both = (np.abs(mu_n) < D_n) & (lam > 0)
-    a_neg = neg | (pos & (rho_neg > 0)) | both
-    a_pos = pos | (neg & (rho_pos > 0)) | both
+    a_neg = (neg & (rho_neg > 0 if confirm else True)) | (pos & (rho_neg > 0)) | both
+    a_pos = (pos & (rho_pos > 0 if confirm else True)) | (neg & (rho_pos > 0)) | both
     return a_neg, a_pos
 
 
-def isolate(mu: np.ndarray, D: np.ndarray, rho: np.ndarray, lam: np.ndarray) -> np.ndarray:
-    """Alarms A_1..A_4 by Algorithms 1 and 2, (N, 4) bool."""
-    a1, a2 = algorithm_pair(mu[:, THETA], D[THETA], rho[:, 0], rho[:, 1], lam[:, 0])
-    a3, a4 = algorithm_pair(mu[:, PHI], D[PHI], rho[:, 2], rho[:, 3], lam[:, 1])
+def isolate(mu: np.ndarray, D: np.ndarray, rho: np.ndarray, lam: np.ndarray, confirm: bool = False) -> np.ndarray:
+    """Alarms A_1..A_4 by Algorithms 1 and 2, (N, 4) bool (``confirm``: see :func:`algorithm_pair`)."""
+    a1, a2 = algorithm_pair(mu[:, THETA], D[THETA], rho[:, 0], rho[:, 1], lam[:, 0], confirm)
+    a3, a4 = algorithm_pair(mu[:, PHI], D[PHI], rho[:, 2], rho[:, 3], lam[:, 1], confirm)
     return np.stack([a1, a2, a3, a4], axis=1)
-
-
-def primary_alarms(mu: np.ndarray, D: np.ndarray) -> np.ndarray:
-    """The alarms that Algorithms 1 and 2 raise from the sign of one residual alone (line 1 -> A1 / A3,
-    line 5 -> A2 / A4), (N, 4) bool; the other alarms of :func:`isolate` come from rho and lambda (lines 2, 6, 9),
-    which combine several channels."""
-    th, ph = mu[:, THETA], mu[:, PHI]
-    return np.stack([th < -D[THETA], th > D[THETA], ph < -D[PHI], ph > D[PHI]], axis=1)
-
 
 
 @lru_cache(maxsize=8)
@@ -138,23 +132,40 @@ def identify(alarms: np.ndarray, mu: np.ndarray, sig: np.ndarray, cc: np.ndarray
     return np.where(alarms, unmasked, 0.0)
 
 
-def rho_lambda_worst_case(mu: np.ndarray, bounds: DisturbanceBounds, cc: np.ndarray,
-                          p: QBall2Params) -> tuple[np.ndarray, np.ndarray]:
+def rho_lambda_worst_case(mu: np.ndarray, bounds: DisturbanceBounds, cc: np.ndarray, p: QBall2Params,
+                          trend: np.ndarray | None = None,
+                          model_uncertainty: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Isolation tests that hold for every disturbance inside the bounds (41), (N, 4) and (N, 2).
 
-    From (76)/(78), f = W (d - chi3) with W = M^-1 zeta^-1(chi1). rho_i here is the smallest f_i over
-    d in [d_lower, d_upper] and lambda_1, lambda_2 the smallest f1 + f2 and f3 + f4, so rho_i > 0 (lambda > 0)
-    means no admissible disturbance explains the residuals with a healthy rotor i (pair). The thesis's
-    (43) puts sigma (42) in place of d; with bounds on both sides of zero its rho and lambda can be positive
-    for a healthy rotor by up to min(|d_lower|, |d_upper|) times the yaw gain Jz/(2 K_tau) (measured: false
-    A3 = A4 alarms during rotor 1-2 faults, see `qfc report fd`); ``isolation_test = "thesis"`` selects (43).
+    From (76)/(78), f = W (d - chi3) with W = M^-1 zeta^-1(chi1). rho_i here is the smallest f_i and
+    lambda_1, lambda_2 the smallest f1 + f2 and f3 + f4 over everything the residuals leave open, so rho_i > 0
+    (lambda > 0) means nothing admissible explains the residuals with a healthy rotor i (pair). What is open:
+
+    - the disturbance, d_n in [d_lower_n, d_upper_n] (41);
+    - where each residual is heading (``trend``, (N, 4), the change of mu(chi3) over the last trend horizon,
+      or None): the residual may be anywhere between mu_n and mu_n + trend_n. After a fault starts or ends the
+      channels' observers converge at different speeds (Remark 1): the yaw channel, whose fault signature
+      K_tau/Jz is small against the mocap noise, moves 0.2-0.3 s after z and theta, and without this a healthy
+      rotor's rho or lambda is positive until it catches up;
+    - the fault signature's gain, each term W_in (d_n - mu_n) known to within a relative ``model_uncertainty``:
+      fault-free bounds do not cover an error that grows with the fault (measured on the realistic profile,
+      steady faulty flight of every FD scenario: up to 3.9 % of the signature per channel; with the mocap
+      noise switched off it falls below 0.4 %, so it comes from the noise through the loop, not from the
+      model's parameters).
+
+    The thesis's (43) puts sigma (42) in place of d; with bounds on both sides of zero its rho and lambda can be
+    positive for a healthy rotor by up to min(|d_lower|, |d_upper|) times the yaw gain Jz/(2 K_tau) (measured:
+    false A3 = A4 alarms during rotor 1-2 faults, see `qfc report fd`); ``isolation_test = "thesis"`` selects
+    (43). Every allowance only lowers rho and lambda: it can delay or withhold an alarm, never raise one.
     """
     W = identification_matrix(p, cc)  # (N, 4, 4)
-    lo = (bounds.lower - mu)[:, None, :]
-    hi = (bounds.upper - mu)[:, None, :]
+    mu_low, mu_high = (mu, mu) if trend is None else (np.minimum(mu, mu + trend), np.maximum(mu, mu + trend))
+    lo = (bounds.lower - mu_high)[:, None, :]
+    hi = (bounds.upper - mu_low)[:, None, :]
 
     def smallest(weights: np.ndarray) -> np.ndarray:
-        return np.minimum(weights * lo, weights * hi).sum(axis=2)
+        terms = np.minimum(weights * lo, weights * hi)
+        return (terms - model_uncertainty * np.abs(terms)).sum(axis=2)
 
     rho = smallest(W)
     lam = smallest(np.stack([W[:, 0] + W[:, 1], W[:, 2] + W[:, 3]], axis=1))

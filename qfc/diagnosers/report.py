@@ -118,7 +118,8 @@ def report_fd(scenario: str, seeds: list[int], duration: float | None = None, jo
           f"{duration or scn.duration:g} s, profile {scn.profile}; bounds {cal.provenance['source']} "
           f"(margin {cal.margin:g}); window {settings['window']:g} s, persistence {settings['persistence']} "
           f"samples, start {settings['start_time']:g} s\n  delta {settings['delta']}, isolation test "
-          f"{settings['isolation_test']}, secondary persistence {settings['secondary_persistence']:g} s", flush=True)
+          f"{settings['isolation_test']}, trend horizon {settings['trend_horizon']:g} s, model uncertainty "
+          f"{settings['model_uncertainty']:g}", flush=True)
     flights = fly_seeds(scenario, seeds, None, jobs, duration)
     scores = [score_flight(f) for f in flights]
 

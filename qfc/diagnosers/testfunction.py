@@ -7,6 +7,7 @@ Test function (moving average over the trailing window DeltaT, Ch. 3.8 after [45
 on samples: the mean of the last ``window`` samples (of the samples so far while fewer have arrived).
 Persistence: an output (the detection flag, an alarm A_i) changes only after the condition that asks for
 the change has held for ``samples`` consecutive samples (100 samples = 0.2 s in the thesis).
+Trend: how much the filtered residuals moved over a short horizon, for the isolation test.
 """
 
 from __future__ import annotations
@@ -60,31 +61,25 @@ class Persistence:
         return self.output
 
 
-class AlarmLatch:
-    """Persistence for the alarms A_i with two kinds of evidence (Ch. 3.8 and Remark 1).
+class Trend:
+    """Change of a signal over the last ``samples`` samples, x(t) - x(t - samples dt), per vehicle and channel.
 
-    An alarm switches on when its condition has held ``primary`` samples in a row with a primary reason
-    (Algorithm 1/2 lines 1 and 5: a residual's own sign), or ``secondary`` samples in a row with any reason
-    (also rho and lambda, lines 2, 6, 9, which combine channels whose observers converge at different speeds
-    after a fault step, so they can be wrong for about the window plus the convergence time); it switches off
-    when the condition has been false ``off`` samples in a row, so a secondary reason keeps a raised alarm up
-    while a residual changes sign.
+    The isolation test reads it as where each filtered residual is heading (qfc.diagnosers.isolation.
+    rho_lambda_worst_case). Until ``samples`` samples have arrived it is the change since the first one.
     """
 
-    def __init__(self, n_vehicles: int, channels: int, primary: int, secondary: int, off: int):
-        if min(primary, secondary, off) < 1:
-            raise ValueError("persistence must be >= 1 sample")
-        self.primary, self.secondary, self.off = primary, secondary, off
-        self.output = np.zeros((n_vehicles, channels), dtype=bool)
-        self.run_primary = np.zeros((n_vehicles, channels), dtype=np.int64)
-        self.run_any = np.zeros((n_vehicles, channels), dtype=np.int64)
-        self.run_false = np.zeros((n_vehicles, channels), dtype=np.int64)
+    def __init__(self, n_vehicles: int, channels: int, samples: int):
+        if samples < 1:
+            raise ValueError(f"trend horizon must be >= 1 sample, got {samples}")
+        self.samples = samples
+        self.buffer = np.zeros((n_vehicles, samples, channels))
+        self.count = 0
 
-    def step(self, primary: np.ndarray, any_reason: np.ndarray) -> np.ndarray:
-        any_reason = any_reason | primary
-        self.run_primary = np.where(primary, self.run_primary + 1, 0)
-        self.run_any = np.where(any_reason, self.run_any + 1, 0)
-        self.run_false = np.where(any_reason, 0, self.run_false + 1)
-        on = (self.run_primary >= self.primary) | (self.run_any >= self.secondary)
-        self.output = np.where(self.output, self.run_false < self.off, on)
-        return self.output
+    def step(self, x: np.ndarray) -> np.ndarray:
+        i = self.count % self.samples
+        if self.count == 0:
+            self.buffer[:] = x[:, None, :]
+        past = self.buffer[:, i].copy()
+        self.buffer[:, i] = x
+        self.count += 1
+        return x - past

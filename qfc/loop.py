@@ -10,6 +10,7 @@ that receive each :class:`TickRecord` and must not block.
 from __future__ import annotations
 
 import signal
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -85,6 +86,10 @@ class FlightStack:
         # Optional modules: present only when the config has their table.
         self.diagnoser = (registry.build("diagnoser", root.sub("diagnoser"), params, n_vehicles, dt)
                           if "diagnoser" in config else None)
+        check = getattr(self.diagnoser, "companion_warnings", None)
+        self.warnings: list[str] = check(config) if check is not None else []
+        for text in self.warnings:
+            print(f"qfc: warning: {text}", file=sys.stderr, flush=True)
         self.modules = {k: root.sub(k).string("type") for k in MODULE_SECTIONS + OPTIONAL_SECTIONS if k in config}
         self.config, self.source = config, source  # as loaded (telemetry's status queryable reports them)
         self._MT = mixer_matrix(params).T

@@ -60,6 +60,25 @@ def test_diagnoser_refuses_bounds_calibrated_with_other_settings(params):
         FlightStack(cfg, src, params)
 
 
+def test_bounds_warn_when_the_companion_differs(params, capsys):
+    from qfc.diagnosers.campaign import scenario_companion
+
+    cfg = scenario_companion("fd_nominal")  # the companion helix47_gusts was calibrated with
+    assert FlightStack(cfg, "fd_nominal", params).warnings == []
+    cfg["position_controller"] = dict(cfg["position_controller"], kp=[4.0, 4.0, 12.0])
+    stack = FlightStack(cfg, "fd_nominal", params)
+    assert len(stack.warnings) == 1 and "position_controller.kp" in stack.warnings[0]
+    assert "qfc: warning:" in capsys.readouterr().err
+
+
+def test_calibrate_records_the_companion(tmp_path, params):
+    out = tmp_path / "bounds.toml"
+    assert main(["calibrate", "fd_nominal", "--flights", "1", "--duration", "5.2", "--out", str(out)]) == 0
+    cal = load_calibration(str(out), "test")
+    assert cal.companion["position_controller.kp"] == [3.0, 3.0, 12.0]
+    assert cal.companion["observer.delta_eta"] == 30.0 and "diagnoser.type" not in cal.companion
+
+
 def test_unknown_diagnoser_key_names_the_key(params):
     cfg, src = companion_config("default", {"diagnoser": {"type": "reduced_ftsmo", "bounds": "helix47_gusts",
                                                           "windwo": 1.0}})

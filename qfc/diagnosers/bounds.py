@@ -3,11 +3,15 @@
 A bounds file (configs/diagnoser/NAME.toml) holds the observed extremes of the test function mu(chi3) over
 fault-free flights, the margin, the bounds (41) = (1 + margin) * observed extremes (each widened away from
 zero, with zero always inside [lower, upper]) and D_n = max(|lower_n|, |upper_n|). It also records the
-observer and test-function settings it was measured with: bounds are only valid for those settings.
+observer and test-function settings it was measured with (bounds are only valid for those settings: the
+diagnoser refuses others) and the companion it flew with ([companion], every key but the diagnoser's and the
+loop's, flattened): the residuals' disturbance part depends on the closed loop, so a companion that differs
+draws a warning naming the keys (a user may fly other gains on purpose, e.g. to test the bounds).
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,6 +24,28 @@ from qfc.diagnosers.reduced_ftsmo import CHANNELS
 
 # Settings that change the residuals or the test function: a bounds file is valid only for the same values.
 SETTINGS = ("delta", "recursive_coefficients", "discretization", "window", "start_time")
+# Companion tables that do not change the residuals (the diagnoser's own settings are checked by SETTINGS).
+COMPANION_IGNORED = ("diagnoser", "loop")
+
+
+def flatten(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested tables as dotted keys: {"observer": {"delta": 10}} -> {"observer.delta": 10}."""
+    out: dict[str, Any] = {}
+    for key, value in config.items():
+        if not prefix and key in COMPANION_IGNORED:
+            continue
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flatten(value, name + "."))
+        else:
+            out[name] = value
+    return out
+
+
+def companion_differences(recorded: dict[str, Any], config: dict[str, Any]) -> list[str]:
+    """Keys where ``config`` (a companion config) differs from the flattened one a calibration recorded."""
+    mine = flatten(config)
+    return sorted(k for k in set(recorded) | set(mine) if recorded.get(k, "<absent>") != mine.get(k, "<absent>"))
 
 
 def widen(observed_lower: np.ndarray, observed_upper: np.ndarray, margin: float) -> DisturbanceBounds:
@@ -37,6 +63,7 @@ class Calibration:
     margin: float
     settings: dict[str, Any]
     provenance: dict[str, Any] = field(default_factory=dict)
+    companion: dict[str, Any] = field(default_factory=dict)  # flattened, see flatten(); empty: not recorded
 
     def to_toml(self) -> str:
         def vec(v: np.ndarray) -> str:
@@ -69,6 +96,10 @@ class Calibration:
                   "", "[bounds]", f"lower = {vec(self.bounds.lower)}  # (41) d_lower",
                   f"upper = {vec(self.bounds.upper)}  # (41) d_upper",
                   f"D = {vec(self.bounds.D)}  # (40) D3..D6 = max(|lower|, |upper|)", ""]
+        if self.companion:
+            lines += ["[companion]  # the companion the bounds were measured with; another one draws a warning"]
+            lines += [f"{json.dumps(k)} = {json.dumps(v)}" for k, v in sorted(self.companion.items())]
+            lines.append("")
         return "\n".join(lines)
 
 
@@ -107,7 +138,7 @@ def load_calibration(name: str, where: str) -> Calibration:
             settings[key] = s.number(key)
     return Calibration(DisturbanceBounds(lower, upper), np.array(o.vector("lower", 4)),
                        np.array(o.vector("upper", 4)), c.number("margin"), settings,
-                       {"scenario": c.string("scenario", ""), "source": src})
+                       {"scenario": c.string("scenario", ""), "source": src}, dict(data.get("companion", {})))
 
 
 def check_settings(cal: Calibration, settings: dict[str, Any], where: str) -> None:

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from qfc.config import CONFIG_DIR, ConfigError, Section
-from qfc.diagnosers.bounds import Calibration, widen
+from qfc.diagnosers.bounds import Calibration, flatten, widen
 from qfc.diagnosers.fd import read_settings
 from qfc.scenario import load_scenario
 
@@ -93,11 +93,17 @@ def fly_seeds(scenario: str, seeds: list[int], overrides: dict[str, Any] | None 
     return flights
 
 
-def diagnoser_settings(scenario: str) -> tuple[dict[str, Any], str]:
+def scenario_companion(scenario: str) -> dict[str, Any]:
+    """The companion config a scenario flies (its companion file with the scenario's tables merged in)."""
     from qfc.loop import companion_config
 
     scn = load_scenario(scenario)
-    cfg, src = companion_config(scn.companion, scn.companion_overrides)
+    return companion_config(scn.companion, scn.companion_overrides)[0]
+
+
+def diagnoser_settings(scenario: str) -> tuple[dict[str, Any], str]:
+    scn = load_scenario(scenario)
+    cfg = scenario_companion(scenario)
     if "diagnoser" not in cfg:
         raise ConfigError(f"{scn.source}: no [diagnoser] table; the scenario must choose the diagnoser settings")
     return read_settings(Section(cfg["diagnoser"], scn.source, ("diagnoser",))), cfg["diagnoser"].get("bounds", "")
@@ -131,7 +137,7 @@ def calibrate(scenario: str, flights: int, seed0: int, margin: float, out: Path 
     cal = Calibration(bounds, lo, hi, margin, settings, {
         "command": f"qfc calibrate {scenario} --flights {flights} --seed0 {seed0} --margin {margin:g}",
         "scenario": scn.name, "flights": flights, "seeds": seeds, "duration": duration or scn.duration,
-        "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())})
+        "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}, flatten(scenario_companion(scenario)))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(cal.to_toml())
     print(f"\nextremes of mu(chi3) per flight (t >= {settings['start_time']:g} s), channels z, phi, theta, psi:")

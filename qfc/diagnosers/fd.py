@@ -27,7 +27,7 @@ import numpy as np
 
 from qfc.config import ConfigError, Section
 from qfc.diagnosers import isolation as iso
-from qfc.diagnosers.bounds import Calibration, check_settings, load_calibration
+from qfc.diagnosers.bounds import Calibration, check_settings, companion_differences, load_calibration
 from qfc.diagnosers.isolation import ISOLATION_TESTS
 from qfc.diagnosers.reduced_ftsmo import ReducedFTSMO
 from qfc.diagnosers.testfunction import MovingAverage, Persistence, Trend
@@ -119,6 +119,19 @@ class FaultDiagnoser(ResidualMonitor):
         calibration = load_calibration(s.string("bounds", ""), s.where)
         check_settings(calibration, settings, s.where)
         return cls(params, n, dt, settings, calibration)
+
+    def companion_warnings(self, config: dict[str, Any]) -> list[str]:
+        """What is wrong with using these bounds in the companion ``config`` (empty: nothing)."""
+        src = self.calibration.provenance.get("source")
+        if not self.calibration.companion:
+            return [f"{src} records no companion: it cannot be checked against this one; recalibrate "
+                    "(`qfc calibrate`) to record it"]
+        diffs = companion_differences(self.calibration.companion, config)
+        if not diffs:
+            return []
+        shown = ", ".join(diffs[:6]) + (f" and {len(diffs) - 6} more" if len(diffs) > 6 else "")
+        return [f"the bounds in {src} were calibrated with another companion ({shown} differ): false alarms or "
+                "missed faults are possible; recalibrate (`qfc calibrate`) with this companion"]
 
     def step(self, meas: Measurement, est: StateEstimate, expected_thrust: np.ndarray, dt: float) -> Diagnosis:
         chi3, mu = self.residuals(meas, expected_thrust, dt)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qfc.diagnosers.bounds import load_calibration
+from qfc.diagnosers.bounds import Calibration, load_calibration
 from qfc.diagnosers.campaign import Flight, diagnoser_settings, fly_seeds
 from qfc.diagnosers.isolation import identification_matrix
 from qfc.diagnosers.reduced_ftsmo import CHANNELS
@@ -113,14 +113,24 @@ def report_fd(scenario: str, seeds: list[int], duration: float | None = None, jo
     scn = load_scenario(scenario)
     settings, bounds_name = diagnoser_settings(scenario)
     cal = load_calibration(bounds_name, f"{scn.source} [diagnoser]")
-    D = cal.bounds.D
     print(f"qfc report fd: {scn.name} ({scn.description})\n  {len(seeds)} seeds {seeds[0]}..{seeds[-1]}, "
-          f"{duration or scn.duration:g} s, profile {scn.profile}; bounds {cal.provenance['source']} "
-          f"(margin {cal.margin:g}); window {settings['window']:g} s, persistence {settings['persistence']} "
-          f"samples, start {settings['start_time']:g} s\n  delta {settings['delta']}, isolation test "
-          f"{settings['isolation_test']}, trend horizon {settings['trend_horizon']:g} s, model uncertainty "
-          f"{settings['model_uncertainty']:g}", flush=True)
+          f"{duration or scn.duration:g} s, profile {scn.profile}\n{settings_text(settings, cal)}", flush=True)
     flights = fly_seeds(scenario, seeds, None, jobs, duration)
+    return report_flights(scn.name, flights, settings, cal, out)
+
+
+def settings_text(settings: dict, cal: Calibration) -> str:
+    """The diagnoser settings and bounds a report was made with, as two indented lines."""
+    return (f"  bounds {cal.provenance['source']} (margin {cal.margin:g}); window {settings['window']:g} s, "
+            f"persistence {settings['persistence']} samples, start {settings['start_time']:g} s\n"
+            f"  delta {settings['delta']}, isolation test {settings['isolation_test']}, trend horizon "
+            f"{settings['trend_horizon']:g} s, model uncertainty {settings['model_uncertainty']:g}")
+
+
+def report_flights(name: str, flights: list[Flight], settings: dict, cal: Calibration,
+                   out: Path | bool | None = True) -> int:
+    """The tables (and figures) of ``qfc report fd`` for flights already flown (or replayed)."""
+    D = cal.bounds.D
     scores = [score_flight(f) for f in flights]
 
     print("\nFault onsets: delay after onset (s) of the detection flag (40) rising ('on' = already up) and of "
@@ -191,10 +201,10 @@ def report_fd(scenario: str, seeds: list[int], duration: float | None = None, jo
           f"wall {sum(f.wall for f in flights):.0f} s for {len(flights)} flights")
 
     if out:
-        folder = out if isinstance(out, Path) else Path("runs") / f"fd-{scn.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+        folder = out if isinstance(out, Path) else Path("runs") / f"fd-{name}-{time.strftime('%Y%m%d-%H%M%S')}"
         from qfc.diagnosers.figures import save_figures
 
-        paths = save_figures(flights, cal, folder, scn.name)
+        paths = save_figures(flights, cal, folder, name)
         print(f"\nfigures: {', '.join(str(p) for p in paths)}")
     return 0
 
@@ -216,4 +226,4 @@ def identification_table(flights: list[Flight]) -> list[dict]:
     return rows
 
 
-__all__ = ["report_fd", "score_flight", "windows", "CHANNELS"]
+__all__ = ["report_fd", "report_flights", "settings_text", "score_flight", "windows", "CHANNELS"]

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from qfc.diagnosers.bounds import load_calibration
 from qfc.diagnosers.testfunction import MovingAverage
 from qfc.model import mixer_matrix
 from qfc.sim import simulate
@@ -49,7 +50,9 @@ def test_residuals_follow_76(flight, segment):
     lo, hi = SEGMENTS[segment]
     m = (t >= lo) & (t < hi)
     err = np.abs(mu[m] - mu_76[m]).max(axis=0)
-    tol = 0.1 + 0.03 * np.abs(mu_76[m]).max(axis=0)  # noise/latency floor + 3 % of the fault's effect
+    # Noise floor: the calibrated D (40), the largest fault-free excursion of mu with the 1.5 margin, for the
+    # observer gains these scenarios use; plus 3 % of the fault's effect.
+    tol = load_calibration("helix47_gusts", "test").bounds.D + 0.03 * np.abs(mu_76[m]).max(axis=0)
     assert np.all(err <= tol), f"{segment}: max |mu - mu(76)| {err} > {tol}"
 
 

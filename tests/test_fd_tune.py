@@ -38,9 +38,10 @@ def test_replay_equals_the_in_loop_diagnosis(tmp_path, monkeypatch):
     rec = fd_tune.load_recordings(tmp_path)[0]
     replayed = fd_tune.replay_one(rec, settings, load_calibration(bounds, "test"))
     assert np.array_equal(replayed.gamma, in_loop.gamma) and replayed.gamma[-1, 1] == 0.25
-    assert np.allclose(replayed.filtered, in_loop.filtered, rtol=0, atol=1e-12)
+    # Equal to rounding (1e-12 on residuals of order 10: the rotor model's floating-point path differs).
+    assert np.allclose(replayed.filtered, in_loop.filtered, rtol=1e-9, atol=1e-9)
     assert np.array_equal(replayed.alarms, in_loop.alarms) and replayed.alarms[:, 1].any()
-    assert np.allclose(replayed.loe_estimate, in_loop.loe_estimate, rtol=0, atol=1e-12)
+    assert np.allclose(replayed.loe_estimate, in_loop.loe_estimate, rtol=1e-9, atol=1e-9)
 
 
 def test_replay_cli_refuses_observer_settings_without_nominal_flights(tmp_path):

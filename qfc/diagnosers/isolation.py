@@ -148,8 +148,9 @@ def rho_lambda_worst_case(mu: np.ndarray, bounds: DisturbanceBounds, cc: np.ndar
       K_tau/Jz is small against the mocap noise, moves 0.2-0.3 s after z and theta, and without this a healthy
       rotor's rho or lambda is positive until it catches up;
     - the fault signature's gain, each term W_in (d_n - mu_n) known to within a relative ``model_uncertainty``:
-      fault-free bounds do not cover an error that grows with the fault (measured on the realistic profile,
-      steady faulty flight of every FD scenario: up to 3.9 % of the signature per channel; with the mocap
+      fault-free bounds do not cover an error that grows with the fault (measured on the realistic profile
+      over the FD scenarios, more than 3.5 s after a fault starts or ends: up to 3.9 % of the signature per
+      channel, with the observer gains of configs/scenarios/fd_*.toml and with 3x smaller ones; with the mocap
       noise switched off it falls below 0.4 %, so it comes from the noise through the loop, not from the
       model's parameters).
 

@@ -1,9 +1,14 @@
 """Scenario files (configs/scenarios/NAME.toml): a whole flight in one place.
 
-    [scenario]   description, duration (s), seed, profile (configs/sitl/), companion (configs/companion/)
+    [scenario]   description, duration (s), seed, profile (configs/sitl/), companion (configs/companion/),
+                 base (another scenario this one starts from)
     [plant] [mocap] [disturbances] [gusts] [[faults]]        -> override the plant profile
     [trajectory] [observer] [position_controller] [attitude_controller] [allocation]
                                                              -> override the companion config
+
+With ``base``, the base scenario's tables are merged under this file's (nested tables key by key; arrays such
+as [[faults]] replaced whole), so a family of flights (configs/scenarios/fd_*.toml) keeps its common setup in
+one file and each member states only what differs.
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from qfc.config import ConfigError, Section, load_toml, resolve
+from qfc.config import ConfigError, Section, load_toml, merge, resolve
 
 PLANT_TABLES = ("plant", "mocap", "disturbances", "gusts", "faults")
 COMPANION_TABLES = (
@@ -34,9 +39,25 @@ class Scenario:
     companion_overrides: dict[str, Any] = field(default_factory=dict)
 
 
-def load_scenario(name: str | Path) -> Scenario:
+def scenario_data(name: str | Path, seen: tuple[str, ...] = ()) -> tuple[Path, dict[str, Any]]:
+    """A scenario file's tables with its ``base`` chain merged under them (``base`` itself removed)."""
     path = resolve(name, "scenarios")
+    if str(path) in seen:
+        raise ConfigError(f"{path} [scenario] base: a cycle ({' -> '.join(seen + (str(path),))})")
     data = load_toml(path)
+    head = data.get("scenario", {})
+    base = head.get("base") if isinstance(head, dict) else None
+    if base is None:
+        return path, data
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"{path} [scenario] base: must be a scenario name, got {base!r}")
+    _, under = scenario_data(base, seen + (str(path),))
+    own = dict(data, scenario={k: v for k, v in head.items() if k != "base"})
+    return path, merge(under, own)
+
+
+def load_scenario(name: str | Path) -> Scenario:
+    path, data = scenario_data(name)
     src = str(path)
     head = Section(data.get("scenario"), src, ("scenario",))
     head.check_known({"description", "duration", "seed", "profile", "companion"})

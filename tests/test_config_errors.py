@@ -108,6 +108,24 @@ def test_scenario_errors_name_the_key(tmp_path):
     assert "seed" in one_line(exc) and "integer" in str(exc.value)
 
 
+def test_scenario_base_merges_under_and_refuses_cycles(tmp_path):
+    base = write(tmp_path, "base.toml", "[scenario]\nduration = 30\nseed = 4\n[observer]\ndelta_xi = 10.0\n"
+                 "delta_eta = 30.0\n[[faults]]\nrotor = 1\nloe = 0.2\nat = 5.0\n")
+    child = write(tmp_path, "child.toml", f"[scenario]\nbase = '{base}'\nduration = 12\n[observer]\n"
+                  "delta_eta = 20.0\n[[faults]]\nrotor = 3\nloe = 0.1\nat = 2.0\n")
+    scn = load_scenario(child)
+    assert scn.duration == 12 and scn.seed == 4 and scn.name == "child"
+    assert scn.companion_overrides["observer"] == {"delta_xi": 10.0, "delta_eta": 20.0}  # merged key by key
+    assert scn.plant_overrides["faults"] == [{"rotor": 3, "loe": 0.1, "at": 2.0}]  # arrays replaced whole
+    loop_a = tmp_path / "loop_a.toml"
+    loop_b = write(tmp_path, "loop_b.toml", f"[scenario]\nbase = '{loop_a}'\n")
+    loop_a.write_text(f"[scenario]\nbase = '{loop_b}'\n")
+    with pytest.raises(ConfigError, match="base: a cycle"):
+        load_scenario(loop_a)
+    with pytest.raises(ConfigError, match="no such config file"):
+        load_scenario(write(tmp_path, "orphan.toml", "[scenario]\nbase = 'no_such_scenario'\n"))
+
+
 def test_invalid_toml_and_missing_file_name_the_file(tmp_path):
     bad = write(tmp_path, "broken.toml", "[scenario\nduration = 1\n")
     with pytest.raises(ConfigError) as exc:

@@ -31,7 +31,7 @@ import numpy as np
 
 from qfc.actuators import RotorModel
 from qfc.config import ConfigError, Section
-from qfc.diagnosers.bounds import Calibration, check_settings, flatten, load_calibration, widen
+from qfc.diagnosers.bounds import Calibration, check_settings, flatten, load_calibration, observed_extremes, widen
 from qfc.diagnosers.campaign import Flight, scenario_companion
 from qfc.diagnosers.fd import FaultDiagnoser, ResidualMonitor, read_settings
 from qfc.diagnosers.report import report_flights, settings_text
@@ -96,16 +96,15 @@ def ticks(rec: dict[str, Any]):
 
 
 def calibrate_from(folder: Path, settings: dict[str, Any], margin: float, p) -> Calibration:
-    lo, hi = np.full(4, np.inf), np.full(4, -np.inf)
     recs = load_recordings(folder)
+    runs = []
     for rec in recs:
         if np.any(rec["gamma"] > 0):
             raise ConfigError(f"{folder} seed {rec['meta']['seed']}: has faults; calibration needs fault-free flights")
         mon = ResidualMonitor(p, 1, rec["meta"]["dt"], settings)
-        for meas, thrust in ticks(rec):
-            _, mu = mon.residuals(meas, thrust, rec["meta"]["dt"])
-            if meas.t >= settings["start_time"]:
-                lo, hi = np.minimum(lo, mu[0]), np.maximum(hi, mu[0])
+        mu = np.array([mon.residuals(meas, thrust, rec["meta"]["dt"])[1][0] for meas, thrust in ticks(rec)])
+        runs.append((rec["inputs"][:, 0], mu))
+    _, lo, hi = observed_extremes(runs, settings["start_time"])
     seeds = [r["meta"]["seed"] for r in recs]
     return Calibration(widen(lo, hi, margin), lo, hi, margin, settings,
                        {"source": f"replay of {folder} (seeds {seeds[0]}..{seeds[-1]})"},

@@ -12,6 +12,7 @@ draws a warning naming the keys (a user may fly other gains on purpose, e.g. to 
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,6 +47,17 @@ def companion_differences(recorded: dict[str, Any], config: dict[str, Any]) -> l
     """Keys where ``config`` (a companion config) differs from the flattened one a calibration recorded."""
     mine = flatten(config)
     return sorted(k for k in set(recorded) | set(mine) if recorded.get(k, "<absent>") != mine.get(k, "<absent>"))
+
+
+def observed_extremes(runs: Iterable[tuple[np.ndarray, np.ndarray]],
+                      start_time: float) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray]:
+    """Extremes of mu(chi3) per channel at t >= start_time over fault-free runs of (t (K,), mu (K, 4)):
+    each run's (lowest, highest) and the overall lowest and highest, which (41) widens."""
+    per_run = []
+    for t, mu in runs:
+        kept = mu[t >= start_time]
+        per_run.append((kept.min(axis=0), kept.max(axis=0)))
+    return (per_run, np.min([lo for lo, _ in per_run], axis=0), np.max([hi for _, hi in per_run], axis=0))
 
 
 def widen(observed_lower: np.ndarray, observed_upper: np.ndarray, margin: float) -> DisturbanceBounds:

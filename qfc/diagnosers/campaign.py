@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 
 from qfc.config import CONFIG_DIR, ConfigError, Section
-from qfc.diagnosers.bounds import Calibration, flatten, widen
+from qfc.diagnosers.bounds import Calibration, flatten, observed_extremes, widen
 from qfc.diagnosers.fd import read_settings
-from qfc.scenario import load_scenario
+from qfc.scenario import Scenario, load_scenario
 
 
 @dataclass
@@ -93,20 +93,28 @@ def fly_seeds(scenario: str, seeds: list[int], overrides: dict[str, Any] | None 
     return flights
 
 
-def scenario_companion(scenario: str) -> dict[str, Any]:
-    """The companion config a scenario flies (its companion file with the scenario's tables merged in)."""
+def _companion(scn: Scenario) -> dict[str, Any]:
     from qfc.loop import companion_config
 
-    scn = load_scenario(scenario)
     return companion_config(scn.companion, scn.companion_overrides)[0]
 
 
-def diagnoser_settings(scenario: str) -> tuple[dict[str, Any], str]:
-    scn = load_scenario(scenario)
-    cfg = scenario_companion(scenario)
-    if "diagnoser" not in cfg:
+def _settings(scn: Scenario, companion: dict[str, Any]) -> tuple[dict[str, Any], str]:
+    if "diagnoser" not in companion:
         raise ConfigError(f"{scn.source}: no [diagnoser] table; the scenario must choose the diagnoser settings")
-    return read_settings(Section(cfg["diagnoser"], scn.source, ("diagnoser",))), cfg["diagnoser"].get("bounds", "")
+    table = companion["diagnoser"]
+    return read_settings(Section(table, scn.source, ("diagnoser",))), table.get("bounds", "")
+
+
+def scenario_companion(scenario: str) -> dict[str, Any]:
+    """The companion config a scenario flies (its companion file with the scenario's tables merged in)."""
+    return _companion(load_scenario(scenario))
+
+
+def diagnoser_settings(scenario: str) -> tuple[dict[str, Any], str]:
+    """The scenario's diagnoser settings (read_settings) and the name of its bounds file."""
+    scn = load_scenario(scenario)
+    return _settings(scn, _companion(scn))
 
 
 def calibrate(scenario: str, flights: int, seed0: int, margin: float, out: Path | None, jobs: int = 1,
@@ -116,7 +124,8 @@ def calibrate(scenario: str, flights: int, seed0: int, margin: float, out: Path 
     if scn.plant_overrides.get("faults"):
         raise ConfigError(f"{scn.source} faults: calibration needs fault-free flights; use the scenario's "
                           "fault-free twin")
-    settings, bounds_name = diagnoser_settings(scenario)
+    companion = _companion(scn)
+    settings, bounds_name = _settings(scn, companion)
     if out is None:
         if not bounds_name:
             raise ConfigError(f"{scn.source} [diagnoser] bounds: missing; name the bounds file there or give --out")
@@ -125,24 +134,17 @@ def calibrate(scenario: str, flights: int, seed0: int, margin: float, out: Path 
     print(f"qfc calibrate: {scn.name}, {flights} fault-free flights (seeds {seeds[0]}..{seeds[-1]}), "
           f"{duration or scn.duration:g} s each; residual monitor only (no bounds needed)", flush=True)
     runs = fly_seeds(scenario, seeds, {"diagnoser": {"type": "residuals"}}, jobs, duration)
-    lo = np.full(4, np.inf)
-    hi = np.full(4, -np.inf)
-    per_flight = []
-    for f in runs:
-        m = f.t >= settings["start_time"]
-        flo, fhi = f.filtered[m].min(axis=0), f.filtered[m].max(axis=0)
-        per_flight.append((f.seed, flo, fhi))
-        lo, hi = np.minimum(lo, flo), np.maximum(hi, fhi)
+    per_flight, lo, hi = observed_extremes(((f.t, f.filtered) for f in runs), settings["start_time"])
     bounds = widen(lo, hi, margin)
     cal = Calibration(bounds, lo, hi, margin, settings, {
         "command": f"qfc calibrate {scenario} --flights {flights} --seed0 {seed0} --margin {margin:g}",
         "scenario": scn.name, "flights": flights, "seeds": seeds, "duration": duration or scn.duration,
-        "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}, flatten(scenario_companion(scenario)))
+        "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}, flatten(companion))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(cal.to_toml())
     print(f"\nextremes of mu(chi3) per flight (t >= {settings['start_time']:g} s), channels z, phi, theta, psi:")
-    for seed, flo, fhi in per_flight:
-        print(f"  seed {seed:>5}: lower {_fmt(flo)}  upper {_fmt(fhi)}")
+    for f, (flo, fhi) in zip(runs, per_flight, strict=True):
+        print(f"  seed {f.seed:>5}: lower {_fmt(flo)}  upper {_fmt(fhi)}")
     print(f"\n{'':10}{'z':>10}{'phi':>10}{'theta':>10}{'psi':>10}")
     print(f"{'observed-':10}{_fmt(lo)}\n{'observed+':10}{_fmt(hi)}")
     print(f"{'lower(41)':10}{_fmt(bounds.lower)}\n{'upper(41)':10}{_fmt(bounds.upper)}\n{'D (40)':10}{_fmt(bounds.D)}")

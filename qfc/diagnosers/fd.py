@@ -107,7 +107,8 @@ class FaultDiagnoser(ResidualMonitor):
         self.detection = Persistence(n_vehicles, 1, settings["persistence"])
         self.alarms = Persistence(n_vehicles, 4, settings["persistence"])
         horizon = int(round(settings["trend_horizon"] / dt))
-        self.trend = Trend(n_vehicles, 4, horizon) if horizon >= 1 else None
+        worst_case = settings["isolation_test"] == "worst_case"
+        self.trend = Trend(n_vehicles, 4, horizon) if horizon >= 1 and worst_case else None
         self.model_uncertainty = settings["model_uncertainty"]
         self.min_thrust = settings["min_thrust"]
         self.isolation_test = settings["isolation_test"]
@@ -139,15 +140,16 @@ class FaultDiagnoser(ResidualMonitor):
         cc = np.cos(meas.eta1[:, 0]) * np.cos(meas.eta1[:, 1])
         sig = iso.sigma(mu, self.bounds)
         rho, lam = iso.rho_lambda(mu, sig, self.D, cc, self.p)
-        trend = self.trend.step(mu) if self.trend is not None else None
         if self.isolation_test == "worst_case":
+            trend = self.trend.step(mu) if self.trend is not None else None
             rho_test, lam_test = iso.rho_lambda_worst_case(mu, self.bounds, cc, self.p, trend,
                                                            self.model_uncertainty)
         else:
             rho_test, lam_test = rho, lam
         detected_now = iso.detect(mu, self.D) & active
-        confirm = self.isolation_test == "worst_case"
-        alarms_now = iso.isolate(mu, self.D, rho_test, lam_test, confirm) & detected_now[:, None]
+        # With the worst-case tests a rotor named by a residual's sign must pass its rho test too.
+        alarms_now = iso.isolate(mu, self.D, rho_test, lam_test, self.isolation_test == "worst_case")
+        alarms_now &= detected_now[:, None]
         detected = self.detection.step(detected_now[:, None])[:, 0].copy()
         alarms = self.alarms.step(alarms_now).copy()
         # (45): rho_i of (43) is row i of M^-1 zeta^-1 (sigma - mu) (tests/test_fd_isolation.py checks

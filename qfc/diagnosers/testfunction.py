@@ -79,7 +79,7 @@ class Trend:
         i = self.count % self.samples
         if self.count == 0:
             self.buffer[:] = x[:, None, :]
-        past = self.buffer[:, i].copy()
+        change = x - self.buffer[:, i]
         self.buffer[:, i] = x
         self.count += 1
-        return x - past
+        return change

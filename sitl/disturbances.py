@@ -18,13 +18,22 @@ class SinusoidDisturbance:
     d_x = 0.2 + 0.1[sin w1 t + cos w6 t]          d_phi   = -2 - 0.5[cos w3 t + sin w6 t]
     d_y = -0.2 + 0.1[sin w5 t - cos w2 t]         d_theta = 3 - 0.5[sin w1 t - cos w5 t]   (75: 2 - ...)
     d_z = -2 - sin w3 t + cos w4 t                d_psi   = 1.5 + 0.5[sin w2 t + cos w4 t]
+
+    The thesis fails rotor 1, and its d_theta > 0 is what (69a) needs: rotor 2 can only push pitch down, the
+    disturbance pushes it up. ``mirror`` = 2, 3, 4 maps the attitude disturbances the way the vehicle's
+    symmetry maps rotor 1 onto that rotor, so that the same constraint holds for it: 2 flips d_theta
+    ((69b)); 3 exchanges d_phi and d_theta ((69c)) and flips d_psi (rotors 3, 4 turn the other way round);
+    4 puts -d_theta on roll ((69d)), d_phi on pitch and flips d_psi. 1 is the set as printed.
     """
 
-    def __init__(self, variant: str = "74", scale: float = 1.0):
+    def __init__(self, variant: str = "74", scale: float = 1.0, mirror: int = 1):
         if variant not in ("74", "75"):
             raise ValueError(f"sinusoid variant must be '74' or '75', got {variant!r}")
+        if mirror not in (1, 2, 3, 4):
+            raise ValueError(f"mirror must be a rotor 1..4, got {mirror!r}")
         self.theta_offset = 3.0 if variant == "74" else 2.0
         self.scale = scale
+        self.mirror = mirror
 
     def __call__(self, t: float, n: int) -> tuple[np.ndarray, np.ndarray]:
         w1, w2, w3, w4, w5, w6 = _W
@@ -43,6 +52,9 @@ class SinusoidDisturbance:
                 1.5 + 0.5 * (s(w2 * t) + c(w4 * t)),
             ]
         )
+        phi, theta, psi = d_eta
+        d_eta = {1: d_eta, 2: np.array([phi, -theta, psi]), 3: np.array([theta, phi, -psi]),
+                 4: np.array([-theta, phi, -psi])}[self.mirror]
         return np.tile(self.scale * d_xi, (n, 1)), np.tile(self.scale * d_eta, (n, 1))
 
 

@@ -8,9 +8,9 @@ Rotor i follows T_i' = omega_r (sat(T_cmd_i) - T_i) (Quanser models the Qball-X4
 lag, omega_r = 15 rad/s); with ``rotor_bandwidth = None`` the rotor is ideal (T = sat(T_cmd)). The
 delivered thrust is (1 - gamma_i) T_i (3).
 
-Ground contact: the vehicle rests on a floor at z = 0. While it touches the floor and the net vertical
-acceleration points down, the floor holds it (no motion). A touchdown (z < 0 after a sub-step) sets it
-level on the floor at rest.
+Ground contact: the vehicle rests on a floor at z = ``floor`` (0 by default). While it touches the floor and the
+net vertical acceleration points down, the floor holds it (no motion). A touchdown (z below the floor after a
+sub-step) sets it level on the floor at rest.
 """
 
 from __future__ import annotations
@@ -36,11 +36,13 @@ class QuadrotorDynamics:
         rotor_bandwidth: float | None,
         ground: bool,
         substeps: int = 2,
+        floor: float = 0.0,
     ):
         self.p = params
         self.M_T = mixer_matrix(params).T
         self.rotor_bandwidth = rotor_bandwidth
         self.ground = ground
+        self.floor = floor
         self.substeps = substeps
         self._gravity = np.array([0.0, 0.0, params.g])
         self._Lxi = params.Lambda_xi
@@ -81,14 +83,14 @@ class QuadrotorDynamics:
         else:
             ds[:, ROTORS] = self.rotor_bandwidth * (thrust_cmd - thrust)
         if self.ground:
-            held = (s[:, 2] <= 0.0) & (ds[:, 5] <= 0.0)
+            held = (s[:, 2] <= self.floor) & (ds[:, 5] <= 0.0)
             if held.any():
                 ds[held, 0:12] = 0.0
         return ds
 
     def contact(self, s: np.ndarray) -> np.ndarray:
         """(N,) bool: the vehicle touches the floor."""
-        return s[:, 2] <= 0.0
+        return s[:, 2] <= self.floor
 
     def step(
         self,
@@ -114,9 +116,9 @@ class QuadrotorDynamics:
             k4 = f(s + h * k3, thrust_cmd, *const)
             s = s + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
             if self.ground:
-                below = s[:, 2] < 0.0
+                below = s[:, 2] < self.floor
                 if np.any(below):
-                    s[below, 2] = 0.0
+                    s[below, 2] = self.floor
                     s[below, 3:6] = 0.0
                     s[below, 6:8] = 0.0
                     s[below, 9:12] = 0.0

@@ -28,6 +28,7 @@ class PlantConfig:
     step: float = 0.002
     substeps: int = 1
     ground: bool = True
+    floor: float = 0.0
     rotor_bandwidth: float | None = 15.0
     command_timeout: float = 0.1
     position_sigma: float = 0.0
@@ -35,6 +36,7 @@ class PlantConfig:
     latency: float = 0.0
     sinusoids: str = "none"
     sinusoid_scale: float = 1.0
+    sinusoid_mirror: int = 1
     gusts: bool = False
     gust_params: dict[str, float] = field(default_factory=dict)
     initial_position: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -47,9 +49,18 @@ class PlantConfig:
 GUST_KEYS = {"mean_speed", "min_speed", "max_speed", "sigma", "tau", "azimuth_deg", "drag_gain"}
 
 
-def load_vehicle(name: str | Path = "qball2") -> QBall2Params:
+def load_vehicle(name: str | Path = "qball2", seen: tuple[str, ...] = ()) -> QBall2Params:
+    """A vehicle file (configs/vehicle/NAME.toml); ``base = "NAME"`` in its [vehicle] table starts from another
+    vehicle file and states only what differs."""
     path = resolve(name, "vehicle")
-    return QBall2Params.from_table(load_toml(path).get("vehicle", {}), f"{path} [vehicle]")
+    table = dict(load_toml(path).get("vehicle", {}))
+    base = table.pop("base", None)
+    if base is not None:
+        if not isinstance(base, str) or str(path) in seen:
+            raise ConfigError(f"{path} [vehicle] base: must name another vehicle file, without cycles")
+        params = load_vehicle(base, seen + (str(path),))
+        table = {**{k: getattr(params, k) for k in params.__dataclass_fields__}, **table}
+    return QBall2Params.from_table(table, f"{path} [vehicle]")
 
 
 def plant_config(
@@ -60,12 +71,12 @@ def plant_config(
     data = merge(load_toml(path), overrides or {})
     src = f"{path}{' + ' + source if source else ''}"
     plant = Section(data.get("plant"), src, ("plant",))
-    plant.check_known({"profile", "vehicle", "step", "integration_step", "ground", "rotor_bandwidth",
+    plant.check_known({"profile", "vehicle", "step", "integration_step", "ground", "floor", "rotor_bandwidth",
                        "command_timeout", "initial_position", "initial_yaw", "seed", "duration"})
     mocap = Section(data.get("mocap"), src, ("mocap",))
     mocap.check_known({"position_sigma", "attitude_sigma_deg", "latency"})
     dist = Section(data.get("disturbances"), src, ("disturbances",))
-    dist.check_known({"sinusoids", "sinusoid_scale", "gusts"})
+    dist.check_known({"sinusoids", "sinusoid_scale", "sinusoid_mirror", "gusts"})
     gusts = Section(data.get("gusts"), src, ("gusts",))
     gusts.check_known(GUST_KEYS)
     bandwidth = plant.number("rotor_bandwidth", 0.0, lo=0.0)
@@ -90,6 +101,7 @@ def plant_config(
         step=step,
         substeps=max(1, int(np.ceil(step / integration_step - 1e-9))),
         ground=plant.boolean("ground", True),
+        floor=plant.number("floor", 0.0, hi=0.0),
         rotor_bandwidth=bandwidth if bandwidth > 0 else None,
         command_timeout=plant.number("command_timeout", 0.1, lo=0.0, lo_open=True),
         position_sigma=mocap.number("position_sigma", 0.0, lo=0.0),
@@ -97,6 +109,7 @@ def plant_config(
         latency=mocap.number("latency", 0.0, lo=0.0, hi=1.0),
         sinusoids=dist.string("sinusoids", "none", choices=("none", "74", "75")),
         sinusoid_scale=dist.number("sinusoid_scale", 1.0),
+        sinusoid_mirror=dist.integer("sinusoid_mirror", 1, lo=1, hi=4),
         gusts=dist.boolean("gusts", False),
         gust_params={k: gusts.number(k) for k in gusts.table},
         initial_position=tuple(plant.vector("initial_position", 3, (0.0, 0.0, 0.0))),
@@ -114,9 +127,10 @@ class Plant:
         self.cfg = cfg
         self.p = cfg.vehicle
         self.rng = np.random.default_rng(cfg.seed)
-        self.dynamics = QuadrotorDynamics(self.p, cfg.rotor_bandwidth, cfg.ground, cfg.substeps)
+        self.dynamics = QuadrotorDynamics(self.p, cfg.rotor_bandwidth, cfg.ground, cfg.substeps, cfg.floor)
         self.sinusoids = (
-            SinusoidDisturbance(cfg.sinusoids, cfg.sinusoid_scale) if cfg.sinusoids != "none" else None
+            SinusoidDisturbance(cfg.sinusoids, cfg.sinusoid_scale, cfg.sinusoid_mirror)
+            if cfg.sinusoids != "none" else None
         )
         self.gusts = FanGusts(self.p, np.random.default_rng([cfg.seed, 1]), **cfg.gust_params) if cfg.gusts else None
         self.mocap = MotionCapture(
@@ -129,7 +143,7 @@ class Plant:
         self.state = np.zeros((1, STATE_SIZE))
         self.state[0, XI1] = cfg.initial_position
         self.state[0, 8] = cfg.initial_yaw
-        if cfg.rotor_bandwidth is not None and cfg.initial_position[2] > 0:
+        if cfg.rotor_bandwidth is not None and cfg.initial_position[2] > cfg.floor:  # in the air: rotors running
             self.state[0, ROTORS] = self.p.hover_thrust
         self.k = 0
         self.thrust_cmd = np.zeros((1, 4))

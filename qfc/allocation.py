@@ -4,6 +4,27 @@ T = M^-1 (u_z, tau_phi, tau_theta, tau_psi). When that leaves the box, yaw is gi
 moment is scaled by the largest alpha in [0, 1] that keeps T0 + alpha dT_psi inside, where T0 carries
 thrust, roll and pitch; what is still outside is clipped. ``saturated`` flags the ticks where anything
 was given up.
+
+With a supervisor (qfc.supervisor) the allocation also takes, per vehicle and rotor, the effectiveness
+e_i = 1 - gamma_i the supervisor accommodates and the rotor it has given up:
+
+- Fault accommodation (52): T = M^-1 u + f_hat with f_hat = Gamma_hat T, the fault on the thrust actually
+  commanded (51), so T_i = (M^-1 u)_i / (1 - gamma_hat_i). The allocation works on the thrusts the rotors
+  deliver, D = M^-1 u inside 0 <= D_i <= e_i T_max, and commands T_i = D_i / e_i.
+  (54a)-(54b) are the same compensation written on the virtual controls (nu and tau raised by the fault's
+  wrench M f_hat); it is applied once, here, so that it works under any position or attitude law.
+- Rotor failure (Ch. 5, (60)): rotor r's column is gone and yaw is given up, (61)-(62). The three healthy
+  rotors deliver (u_z, tau_phi, tau_theta) exactly, D_h = M3^-1 (u_z, tau_phi, tau_theta). The failed rotor is
+  commanded ``failed_rotor_thrust``: a real failed
+  motor delivers nothing whatever it is sent, and a small command keeps it visible to the diagnoser, so a
+  rotor that comes back clears its alarm.
+
+Saturation (``saturation``): "clip" is the plain mixer's rule above; "collective" keeps roll and pitch first,
+the collective thrust second and yaw last, as PX4's mixer does: yaw is scaled down until u_z fits, then the
+collective is moved to the value nearest u_z that keeps every rotor inside (D = D_moments + c n, n the thrusts
+of a unit u_z with no moment), and if no collective fits, roll and pitch are scaled down together until one
+does. A rotor that has lost effectiveness has less room, and clipping it takes roll or pitch away exactly
+when they are needed; the three-rotor allocation always works this way.
 """
 
 from __future__ import annotations
@@ -15,31 +36,119 @@ from qfc.messages import RotorThrusts, Wrench
 from qfc.model import QBall2Params, mixer_matrix
 from qfc.registry import register
 
+HEALTHY = {r: [i for i in range(4) if i != r - 1] for r in range(1, 5)}  # healthy columns without rotor r
+SATURATION = ("clip", "collective")
+
 
 @register("allocation", "inverse_mixer")
 class InverseMixer:
-    def __init__(self, params: QBall2Params):
+    def __init__(self, params: QBall2Params, failed_rotor_thrust: float = 1.0, saturation: str = "clip"):
         self.T_max = params.T_max
-        self.M_inv = np.linalg.inv(mixer_matrix(params))
+        self.M = mixer_matrix(params)
+        self.M_inv = np.linalg.inv(self.M)
         self._MinvT = self.M_inv.T
+        self.failed_rotor_thrust = failed_rotor_thrust
+        self.saturation = saturation
+        self._collective4 = self.M_inv[:, 0]
+        # Three-rotor inverses of the (u_z, tau_phi, tau_theta) rows, and their collective directions.
+        self._three = {r: np.linalg.inv(self.M[:3][:, cols]) for r, cols in HEALTHY.items()}
 
     @classmethod
     def from_config(cls, s: Section, params: QBall2Params, n: int, dt: float) -> InverseMixer:
-        s.check_known({"type"})
-        return cls(params)
+        s.check_known({"type", "failed_rotor_thrust", "saturation"})
+        return cls(params, s.number("failed_rotor_thrust", 1.0, lo=0.0, hi=params.T_max),
+                   s.string("saturation", "clip", choices=SATURATION))
 
-    def step(self, wrench: Wrench) -> RotorThrusts:
-        tau = wrench.torque
-        base = np.column_stack([wrench.thrust, tau[:, 0], tau[:, 1], np.zeros_like(wrench.thrust)]) @ self._MinvT
+    def step(self, wrench: Wrench, effectiveness: np.ndarray | None = None,
+             failed_rotor: np.ndarray | None = None) -> RotorThrusts:
+        """``effectiveness`` (N, 4) in (0, 1] and ``failed_rotor`` (N,) in 0..4 (0: none) come from the
+        supervisor; without them this is the plain inverse mixer."""
+        if effectiveness is None and failed_rotor is None:
+            return self._four(wrench.thrust, wrench.torque, None)
+        n = len(wrench.thrust)
+        e = np.ones((n, 4)) if effectiveness is None else np.clip(effectiveness, 1e-3, 1.0)
+        failed = np.zeros(n, dtype=int) if failed_rotor is None else failed_rotor
+        thrust = np.empty((n, 4))
+        saturated = np.zeros(n, dtype=bool)
+        for r in np.unique(failed):
+            rows = np.flatnonzero(failed == r)
+            u_z, tau = wrench.thrust[rows], wrench.torque[rows]
+            if r == 0:
+                out = self._four(u_z, tau, e[rows])
+            else:
+                out = self._three_rotor(int(r), u_z, tau, e[rows])
+            thrust[rows], saturated[rows] = out.thrust, out.saturated
+        return RotorThrusts(thrust, saturated)
+
+    def _four(self, u_z: np.ndarray, tau: np.ndarray, e: np.ndarray | None) -> RotorThrusts:
+        """All four rotors; delivered-thrust limits e_i T_max when ``e`` is given, commands D_i / e_i."""
+        base = np.column_stack([u_z, tau[:, 0], tau[:, 1], np.zeros_like(u_z)]) @ self._MinvT
         yaw = tau[:, 2:3] * self._MinvT[3][None, :]
+        upper = np.broadcast_to(self.T_max if e is None else self.T_max * e, base.shape)
         thrust = base + yaw
-        outside = np.any((thrust < 0.0) | (thrust > self.T_max), axis=1)
+        outside = np.any((thrust < 0.0) | (thrust > upper), axis=1)
         if np.any(outside):
             alpha = np.ones(len(thrust))
             with np.errstate(divide="ignore", invalid="ignore"):
-                up = np.where(yaw > 0, (self.T_max - base) / yaw, np.inf)
+                up = np.where(yaw > 0, (upper - base) / yaw, np.inf)
                 down = np.where(yaw < 0, (0.0 - base) / yaw, np.inf)
             limit = np.clip(np.minimum(up, down).min(axis=1), 0.0, 1.0)
             alpha = np.where(outside, limit, alpha)
-            thrust = np.clip(base + alpha[:, None] * yaw, 0.0, self.T_max)
+            if self.saturation == "clip":
+                thrust = np.clip(base + alpha[:, None] * yaw, 0.0, upper)
+            else:
+                moments = base - u_z[:, None] * self._collective4[None, :] + alpha[:, None] * yaw
+                rows = np.flatnonzero(outside)
+                thrust[rows] = fit_collective(moments[rows], self._collective4, upper[rows], u_z[rows])
+        if e is not None:
+            thrust = thrust / e
         return RotorThrusts(thrust, outside)
+
+    def _three_rotor(self, rotor: int, u_z: np.ndarray, tau: np.ndarray, e: np.ndarray) -> RotorThrusts:
+        """Rotor ``rotor`` given up: (u_z, tau_phi, tau_theta) on the other three, yaw free (61)-(62)."""
+        cols = HEALTHY[rotor]
+        inv = self._three[rotor]
+        upper = self.T_max * e[:, cols]  # (K, 3) delivered-thrust limits of the healthy rotors
+        moments = np.column_stack([np.zeros_like(u_z), tau[:, 0], tau[:, 1]]) @ inv.T
+        delivered = fit_collective(moments, inv[:, 0], upper, u_z)
+        thrust = np.full((len(u_z), 4), self.failed_rotor_thrust)
+        thrust[:, cols] = delivered / e[:, cols]
+        saturated = np.any(np.abs(delivered - (moments + u_z[:, None] * inv[None, :, 0])) > 1e-9, axis=1)
+        return RotorThrusts(thrust, saturated)
+
+
+def fit_collective(moments: np.ndarray, n_dir: np.ndarray, upper: np.ndarray, u_z: np.ndarray) -> np.ndarray:
+    """Thrusts moments + c n inside [0, upper] with c nearest u_z; where no c fits, the moments are scaled down
+    (bisection on the scale) until one does. Shapes (K, m), (m,), (K, m), (K,) -> (K, m)."""
+    lo, hi = _collective_interval(moments, n_dir, upper)
+    bad = lo > hi
+    if np.any(bad):
+        a_lo, a_hi = np.zeros(bad.sum()), np.ones(bad.sum())
+        for _ in range(30):
+            mid = 0.5 * (a_lo + a_hi)
+            l_, h_ = _collective_interval(mid[:, None] * moments[bad], n_dir, upper[bad])
+            ok = l_ <= h_
+            a_lo, a_hi = np.where(ok, mid, a_lo), np.where(ok, a_hi, mid)
+        moments = moments.copy()
+        moments[bad] *= a_lo[:, None]
+        lo, hi = _collective_interval(moments, n_dir, upper)
+    c = np.minimum(np.maximum(u_z, lo), np.maximum(lo, hi))
+    return np.clip(moments + c[:, None] * n_dir[None, :], 0.0, upper)
+
+
+def _collective_interval(moments: np.ndarray, n_dir: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The collectives c with 0 <= moments + c n <= upper for every rotor, as [lo, hi] (lo > hi: none)."""
+    lo = np.full(len(moments), -np.inf)
+    hi = np.full(len(moments), np.inf)
+    for j, nj in enumerate(n_dir):
+        if nj > 1e-12:
+            lo = np.maximum(lo, -moments[:, j] / nj)
+            hi = np.minimum(hi, (upper[:, j] - moments[:, j]) / nj)
+        elif nj < -1e-12:
+            lo = np.maximum(lo, (upper[:, j] - moments[:, j]) / nj)
+            hi = np.minimum(hi, -moments[:, j] / nj)
+        else:  # the collective does not move this rotor: its moment share must fit by itself
+            out = (moments[:, j] < -1e-12) | (moments[:, j] > upper[:, j] + 1e-12)
+            lo = np.where(out, np.inf, lo)
+            hi = np.where(out, -np.inf, hi)
+    return lo, hi

@@ -4,6 +4,7 @@
     qfc fly      run the companion loop against a plant
     qfc demo     plant + companion as two processes, then the RMS table from the truth log
     qfc inject   inject or clear rotor faults in a running plant
+    qfc land     tell a flying companion to land (MAV_CMD_NAV_LAND to its GCS port)
     qfc modules  list the module names a config can choose
     qfc calibrate  fault-free flights -> the fault diagnoser's disturbance bounds (41), D (40)
     qfc report fd  fault diagnosis scored against the truth over seeded flights, Figs 13-18
@@ -107,13 +108,24 @@ def build_parser() -> argparse.ArgumentParser:
     q = isub.add_parser("clear", help="clear faults (all rotors, or --rotor N)", parents=[link])
     q.add_argument("--rotor", type=int, choices=(1, 2, 3, 4))
 
+    p = sub.add_parser("land", help="tell a flying companion to land (MAV_CMD_NAV_LAND)", description=(
+        "Send COMMAND_LONG MAV_CMD_NAV_LAND to a companion's MAVLink GCS port (`qfc fly --gcs-port N`), as "
+        "QGroundControl or MAVProxy (`long MAV_CMD_NAV_LAND`) would. The supervisor flies the spiral-in "
+        "landing from where the vehicle is and spins the rotors down at touchdown. Exits 0 if accepted, 1 if "
+        "refused (the reason is printed), 2 if nothing answered."))
+    p.add_argument("--gcs", type=parse_address, default=("127.0.0.1", 14551),
+                   help="the companion's GCS port HOST:PORT (default 127.0.0.1:14551)")
+    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for the answer (default 2)")
+
     p = sub.add_parser("calibrate", help="measure the fault diagnoser's disturbance bounds", description=(
         "Fly N fault-free seeded flights of a scenario (in-process, pose through the wire codec) with the "
         "diagnoser's residual generator, and write the disturbance bounds (41) and D (40) = (1 + margin) x "
         "the extremes of the test function mu(chi3) into a bounds file (default: the one the scenario's "
         "[diagnoser] bounds names, under configs/diagnoser/)."))
-    p.add_argument("scenario", metavar="SCENARIO", help="fault-free scenario with a [diagnoser] table")
-    p.add_argument("--flights", type=int, default=10, help="number of fault-free flights (default 10)")
+    p.add_argument("scenario", metavar="SCENARIO", nargs="+",
+                   help="fault-free scenario with a [diagnoser] table; several (flying the same companion) give one "
+                        "bounds file that covers them all")
+    p.add_argument("--flights", type=int, default=10, help="number of fault-free flights per scenario (default 10)")
     p.add_argument("--seed0", type=int, default=1001,
                    help="first seed (default 1001: apart from the evaluation seeds 1, 2, ...)")
     p.add_argument("--margin", type=float, default=0.5,
@@ -137,8 +149,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", type=Path, help="folder for the PNG figures (default runs/fd-<scenario>-<time>)")
     q.add_argument("--no-plots", action="store_true", help="print the tables only")
     from qfc.controllers.compare import add_compare_parser
+    from qfc.studies.fac import add_fac_parser
+    from qfc.studies.ftc import add_ftc_parser
 
     add_compare_parser(rsub)
+    add_fac_parser(rsub)
+    add_ftc_parser(rsub)
     from qfc.controllers.aem_synthesis import add_synth_parser
 
     add_synth_parser(sub)
@@ -229,6 +245,12 @@ def cmd_inject(args) -> int:
     return run_inject(args)
 
 
+def cmd_land(args) -> int:
+    from qfc.inject import run_land
+
+    return run_land(args)
+
+
 def cmd_calibrate(args) -> int:
     from qfc.diagnosers.campaign import calibrate
 
@@ -245,6 +267,14 @@ def cmd_report(args) -> int:
         from qfc.controllers.compare import run_compare
 
         return run_compare(args)
+    if args.report == "fac":
+        from qfc.studies.fac import run_report_fac
+
+        return run_report_fac(args)
+    if args.report == "ftc":
+        from qfc.studies.ftc import run_report_ftc
+
+        return run_report_ftc(args)
     raise SystemExit(f"qfc report: unknown report {args.report!r}")
 
 
@@ -265,7 +295,7 @@ def cmd_modules(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     ground = getattr(args, "ground_handler", None)  # monitor, record, plot, router: qfc/telemetry/options.py
-    handler = ground or {"sitl": cmd_sitl, "fly": cmd_fly, "demo": cmd_demo, "inject": cmd_inject,
+    handler = ground or {"sitl": cmd_sitl, "fly": cmd_fly, "demo": cmd_demo, "inject": cmd_inject, "land": cmd_land,
                "modules": cmd_modules, "calibrate": cmd_calibrate, "report": cmd_report,
                "synth": cmd_synth}[args.verb]
     try:

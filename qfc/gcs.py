@@ -13,6 +13,11 @@ It sends, as system 1 / component AUTOPILOT1, a quad-rotor:
 - STATUSTEXT on every mode change, on each rotor alarm raised or cleared and on detection by the fault
   diagnoser (when there is one), and relayed from the plant (fault injection), prefixed ``plant:``.
 
+It takes COMMAND_LONG (or COMMAND_INT) MAV_CMD_NAV_LAND from any of them (QGroundControl's land, MAVProxy's
+``long MAV_CMD_NAV_LAND``, ``qfc land``): the supervisor starts its landing and the view answers COMMAND_ACK
+ACCEPTED, or DENIED with a STATUSTEXT saying why (no supervisor, already landing or landed); other commands
+are UNSUPPORTED.
+
 Everything is packed and sent on a background thread (qfc.telemetry.queue): the loop's tap only copies a few
 numbers on due ticks.
 """
@@ -23,7 +28,8 @@ import time
 
 import numpy as np
 
-from qfc.telemetry.mode import MODE_NUMBERS, current_mode
+from qfc.supervisor.modes import MODE_NUMBERS
+from qfc.telemetry.mode import current_mode
 from qfc.telemetry.queue import BackgroundQueue
 from qfc.wire import frames
 from qfc.wire import mavlink as wire
@@ -122,7 +128,8 @@ class GcsView:
     def _timers(self) -> None:
         for msg, addr in self.endpoint.poll(0.0):
             self.clients[addr] = time.monotonic()
-            del msg
+            if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
+                self._command(msg, addr)
         now = time.monotonic()
         if now < self._next_second:
             return
@@ -150,6 +157,25 @@ class GcsView:
             missed = min(65535, c.stats.missed)
         self._emit(mavlink2.MAVLink_sys_status_message(0, 0, 0, load, 65535, -1, -1, drop_rate, errors, missed,
                                                        min(65535, queue.dropped if queue else 0), 0, 0))
+
+    def _command(self, msg, addr) -> None:
+        """MAV_CMD_NAV_LAND: ask the supervisor to land; anything else is unsupported. Answered with COMMAND_ACK
+        (and a STATUSTEXT saying why when refused)."""
+        if msg.target_system not in (0, wire.COMPANION_SYSID):
+            return
+        refusal = None
+        if msg.command != mavlink2.MAV_CMD_NAV_LAND:
+            result, refusal = mavlink2.MAV_RESULT_UNSUPPORTED, f"command {msg.command} not supported"
+        else:
+            sup = getattr(self.stack, "supervisor", None)
+            refusal = ("no supervisor in this companion: it cannot land by itself" if sup is None
+                       else sup.request_land(f"MAV_CMD_NAV_LAND from {addr[0]}:{addr[1]}"))
+            result = mavlink2.MAV_RESULT_DENIED if refusal else mavlink2.MAV_RESULT_ACCEPTED
+        if refusal:
+            self.endpoint.send(mavlink2.MAVLink_statustext_message(
+                mavlink2.MAV_SEVERITY_WARNING, refusal[:STATUSTEXT_LEN].encode()), addr)
+        self.endpoint.send(mavlink2.MAVLink_command_ack_message(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                                                msg.get_srcComponent()), addr)
 
     def close(self) -> None:
         if self.companion is not None:

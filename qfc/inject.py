@@ -1,4 +1,5 @@
-"""``qfc inject``: fault injection into a running plant over MAVLink, as a ground station would."""
+"""``qfc inject``: fault injection into a running plant over MAVLink, as a ground station would; and ``qfc land``:
+MAV_CMD_NAV_LAND to a companion's GCS port. :class:`GcsClient` is the ground-station end of both."""
 
 from __future__ import annotations
 
@@ -12,10 +13,13 @@ class NoAnswerError(Exception):
     pass
 
 
-class Injector:
-    def __init__(self, plant: tuple[str, int], timeout: float):
-        self.endpoint = wire.Endpoint(("127.0.0.1" if plant[0].startswith("127.") else "0.0.0.0", 0),
-                                      wire.GCS_SYSID, wire.GCS_COMPID, peer=plant)
+class GcsClient:
+    """A ground station's MAVLink link to one peer (a plant, or a companion's GCS view): send, await the answer,
+    keep the STATUSTEXT that came with it."""
+
+    def __init__(self, peer: tuple[str, int], timeout: float):
+        self.endpoint = wire.Endpoint(("127.0.0.1" if peer[0].startswith("127.") else "0.0.0.0", 0),
+                                      wire.GCS_SYSID, wire.GCS_COMPID, peer=peer)
         self.timeout = timeout
         self.texts: list[str] = []
 
@@ -55,7 +59,7 @@ RESULTS = {v: k.removeprefix("MAV_RESULT_") for k, v in vars(mavlink2).items() i
 
 
 def run_inject(args) -> int:
-    inj = Injector(args.plant, args.timeout)
+    inj = GcsClient(args.plant, args.timeout)
     ok = True
     try:
         if args.fault == "loe":
@@ -88,3 +92,22 @@ def run_inject(args) -> int:
             print(f"plant says: {text}")
         inj.close()
     return 0 if ok else 1
+
+
+def run_land(args) -> int:
+    """``qfc land``: COMMAND_LONG MAV_CMD_NAV_LAND to the companion's GCS view, as QGroundControl sends it."""
+    link = GcsClient(args.gcs, args.timeout)
+    try:
+        link.endpoint.send(mavlink2.MAVLink_command_long_message(
+            wire.COMPANION_SYSID, mavlink2.MAV_COMP_ID_AUTOPILOT1, mavlink2.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0))
+        ans = link._wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == mavlink2.MAV_CMD_NAV_LAND)
+        print(f"NAV_LAND: {RESULTS.get(ans.result, ans.result)}")
+        return 0 if ans.result == mavlink2.MAV_RESULT_ACCEPTED else 1
+    except NoAnswerError:
+        print(f"qfc land: no answer from a companion's GCS port at {args.gcs[0]}:{args.gcs[1]} within "
+              f"{args.timeout:g} s (is `qfc fly --gcs-port {args.gcs[1]}` running?)")
+        return 2
+    finally:
+        for text in link.texts:
+            print(f"companion says: {text}")
+        link.close()

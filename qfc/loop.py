@@ -21,17 +21,20 @@ import numpy as np
 
 from qfc import registry
 from qfc.actuators import RotorModel
-from qfc.config import Section, load_toml, merge, resolve
+from qfc.config import ConfigError, Section, load_toml, merge, resolve
 from qfc.messages import (
     AttitudeReference,
     Diagnosis,
+    FaultEstimate,
     Measurement,
     Reference,
     RotorThrusts,
     StateEstimate,
+    SupervisorDecision,
     Wrench,
 )
 from qfc.model import QBall2Params, mixer_matrix
+from qfc.supervisor.landing import trajectory_centre
 from qfc.wire import mavlink as wire
 from qfc.wire.frames import YawUnwrapper
 from qfc.wire.mavlink import mavlink2
@@ -48,10 +51,12 @@ class TickRecord:
     wrench: Wrench
     rotors: RotorThrusts
     diagnosis: Diagnosis | None = None
+    fault_estimate: FaultEstimate | None = None
+    decision: SupervisorDecision | None = None
 
 
 MODULE_SECTIONS = ("trajectory", "observer", "position_controller", "attitude_controller", "allocation")
-OPTIONAL_SECTIONS = ("diagnoser",)
+OPTIONAL_SECTIONS = ("diagnoser", "fault_estimator", "supervisor")
 # A lockstep plant sends up to two poses ahead (sitl.server.LOCKSTEP_AHEAD) and, when an answer is lost, sends
 # every unanswered pose again: the companion answers a resend of its last three poses; older ones are dropped as
 # time going backwards.
@@ -84,8 +89,17 @@ class FlightStack:
                                        n_vehicles, dt)
         self.allocation = registry.build("allocation", root.sub("allocation"), params, n_vehicles, dt)
         # Optional modules: present only when the config has their table.
-        self.diagnoser = (registry.build("diagnoser", root.sub("diagnoser"), params, n_vehicles, dt)
-                          if "diagnoser" in config else None)
+        def optional(kind: str):
+            return registry.build(kind, root.sub(kind), params, n_vehicles, dt) if kind in config else None
+
+        self.diagnoser = optional("diagnoser")
+        self.fault_estimator = optional("fault_estimator")
+        self.supervisor = optional("supervisor")
+        if self.supervisor is not None:
+            if self.diagnoser is None:
+                raise ConfigError(f"{source} [supervisor]: needs a fault diagnoser to act on; add a [diagnoser] "
+                                  "table (type = \"reduced_ftsmo\") or remove [supervisor]")
+            self.supervisor.trajectory_centre = trajectory_centre(self.trajectory)
         check = getattr(self.diagnoser, "companion_warnings", None)
         self.warnings: list[str] = check(config) if check is not None else []
         for text in self.warnings:
@@ -103,24 +117,42 @@ class FlightStack:
         dt = min(max(dt, 1e-5), 10 * self.dt_nominal)
         self.last_t = meas.t
         est = self.observer.step(meas, self.applied, dt)
-        # The diagnoser sees the measurement, the estimate and the thrusts the rotors were expected to
-        # deliver over the last step (the rotor model's output for the commands sent).
-        diagnosis = (self.diagnoser.step(meas, est, self.rotor_model.thrust, dt)
-                     if self.diagnoser is not None else None)
+        # The diagnosers see the measurement (and the estimate) and the thrusts the rotors were expected to
+        # deliver over the last step if healthy (the rotor model's output for the commands sent).
+        expected = self.rotor_model.thrust
+        diagnosis = self.diagnoser.step(meas, est, expected, dt) if self.diagnoser is not None else None
+        fast = self.fault_estimator.step(meas, expected, dt) if self.fault_estimator is not None else None
         ref = self.trajectory.evaluate(meas.t)
+        sup, decision = self.supervisor, None
+        if sup is not None:
+            decision = sup.decide(meas, est, diagnosis, fast, ref, dt)
+            ref = decision.reference
+            shift = sup.disturbance_shift(meas, est, fast, expected)
+            if shift is not None:
+                self.observer.shift_disturbance(shift)
+                est = self.observer.estimate()
         att = self.position.step(ref, est, meas, dt)
         torque = self.attitude.step(att, est, meas, dt)
+        if sup is not None:
+            torque = sup.constrain(torque)  # Algorithm 3 where a rotor has failed
         wrench = Wrench(att.thrust, torque)
-        rotors = self.allocation.step(wrench)
+        rotors = self.allocation.step(wrench) if sup is None else sup.allocate(self.allocation, wrench, meas.t)
         bad = ~np.all(np.isfinite(rotors.thrust), axis=1)
         if np.any(bad):  # never send NaN: fall back to hover thrust and count it
             self.nonfinite_outputs += int(bad.sum())
             rotors.thrust[bad] = self.p.hover_thrust
         self.saturated_ticks += int(rotors.saturated.sum())
-        # What the rotors will deliver over the next step, as the observer's model input.
-        applied = self.rotor_model.step(rotors.thrust, self.dt_nominal) @ self._MT
+        if sup is not None:
+            sup.monitor(att, est, meas, dt)
+        # What the rotors will deliver over the next step, as the observer's model input: with a supervisor,
+        # what they deliver with the losses it accommodates, (63) and Remark 2 (for the diagnosers the
+        # healthy-rotor expectation above).
+        delivered = self.rotor_model.step(rotors.thrust, self.dt_nominal)
+        if decision is not None:
+            delivered = delivered * (1.0 - sup.loe)
+        applied = delivered @ self._MT
         self.applied = Wrench(applied[:, 0], applied[:, 1:4])
-        return TickRecord(meas, ref, est, att, wrench, rotors, diagnosis)
+        return TickRecord(meas, ref, est, att, wrench, rotors, diagnosis, fast, decision)
 
 
 class LoopStats:
@@ -182,6 +214,7 @@ class Companion:
         self.last_sent: float | None = None
         self.recent_answers: dict[int, mavlink2.MAVLink_message] = {}  # by pose time, for a plant's resend
         self.armed = False
+        self._events_logged = 0  # supervisor transitions printed so far
         self._stop = False
         self.last_heartbeat = 0.0
 
@@ -228,6 +261,12 @@ class Companion:
         self.stats.record(self.last_sent - received)
         for tap in self.taps:
             tap(record)
+        sup = self.stack.supervisor
+        if sup is not None and len(sup.events) > self._events_logged:
+            for t, _, mode, reason in sup.events[self._events_logged:]:
+                if self.verbose:
+                    print(f"[fly t={t:8.3f}] mode {mode}: {reason}", flush=True)
+            self._events_logged = len(sup.events)
 
     def run(self) -> int:
         def on_signal(signum, frame):

@@ -28,6 +28,9 @@ class Reference:
     yaw: np.ndarray  # (N,) psi_d
     yaw_rate: np.ndarray  # (N,)
     yaw_acceleration: np.ndarray  # (N,)
+    # (N,) bool, or None for none: yaw is not tracked (a rotor has failed) and ``yaw``/``yaw_rate`` are the
+    # measured psi and the observer's psi' that (66)-(67) use.
+    yaw_free: np.ndarray | None = None
 
 
 @dataclass
@@ -81,3 +84,26 @@ class Diagnosis:
     alarms: np.ndarray  # (N, 4) bool, per-rotor alarm A_i (Algorithms 1, 2)
     fault_estimate: np.ndarray  # (N, 4) f_hat (45), N
     loe_estimate: np.ndarray  # (N, 4) gamma_hat_i = f_hat_i / T_i
+
+
+@dataclass
+class FaultEstimate:
+    """Output of a fast rotor-fault estimator (the supervisor's first reaction), rotors 1..4 in columns 0..3."""
+
+    unexplained: np.ndarray  # (N, 4) acceleration the healthy model leaves unexplained, per channel (z, phi,
+    # theta, psi): disturbance and faults, d - zeta M Gamma T (38), from a filter without a rate limit
+    change: np.ndarray  # (N, 4) its change since the fault-free baseline
+    loe: np.ndarray  # (N, 4) gamma_hat of the best single/pair fault hypothesis (0 where not in it)
+    statistic: np.ndarray  # (N,) likelihood-ratio statistic of that hypothesis against "no fault"
+    suspected: np.ndarray  # (N, 4) bool: the hypothesis has held its persistence
+
+
+@dataclass
+class SupervisorDecision:
+    """What the supervisor decided this tick, per vehicle: the law and allocation the loop runs."""
+
+    mode: np.ndarray  # (N,) int, index into qfc.supervisor.modes.MODES
+    failed_rotor: np.ndarray  # (N,) int: 1..4 for the rotor given up (rotor-failure control), 0 for none
+    loe: np.ndarray  # (N, 4) gamma the accommodation compensates (52): T = M^-1 u + f_hat, f_hat = gamma T
+    margins: np.ndarray  # (N, 3) constraint margins: (69) for the failed rotor, (71) roll and pitch rates
+    reference: Reference  # the reference the position controller flies (the landing spiral while landing)

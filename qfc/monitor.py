@@ -151,6 +151,19 @@ def render(state: MonitorState, now: float | None = None) -> Group:
     mode_text = Text.assemble(("mode ", "bold"), (str(mode.get("mode", "-")), "bold cyan"),
                               f"  armed={mode.get('armed', '-')}  since t={_f(mode.get('since'), '{:.2f}')} s\n",
                               f"reason: {mode.get('reason', '-')}")
+    sup = latest.get("supervisor")
+    if sup:
+        margins = sup.get("margins") or [None] * 3
+        failed = sup.get("failed_rotor") or 0
+        fast = [i + 1 for i, s in enumerate(sup.get("fast_suspected") or []) if s]
+        mode_text.append(
+            f"\nrotor given up: {failed or 'none'}  accommodated LOE "
+            + " ".join(_f(x, "{:.2f}") for x in sup.get("loe") or [None] * 4)
+            + f"\nmargins (69) {_f(margins[0], '{:+.2f}')} rad/s^2  (71) {_f(margins[1], '{:.1f}')} / "
+            f"{_f(margins[2], '{:.1f}')} rad/s\nfast estimate: "
+            + (", ".join(f"rotor {r} {_f((sup.get('fast_loe') or [None] * 4)[r - 1], '{:.2f}')}" for r in fast)
+               if fast else "no suspicion"),
+            style="bold red" if failed else None)
 
     loop = latest.get("loop", {})
     lat = loop.get("latency_us") or {}
@@ -164,7 +177,7 @@ def render(state: MonitorState, now: float | None = None) -> Group:
         f"telemetry dropped {tele.get('dropped', '-')}  wire received {wire.get('received', '-')}")
 
     keys = Table("key", "Hz", "samples", title="Keys (rate over 2 s)", expand=True)
-    for name in ("state", "reference", "estimate", "thrust", "residuals", "fd", "mode", "loop", "truth"):
+    for name in ("state", "reference", "estimate", "thrust", "residuals", "fd", "supervisor", "mode", "loop", "truth"):
         if name in counts:
             keys.add_row(name, f"{state.rate(name, now):.0f}", str(counts[name]))
 

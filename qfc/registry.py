@@ -12,8 +12,9 @@ from typing import Any
 
 from qfc.config import ConfigError, Section
 
-KINDS = ("trajectory", "observer", "diagnoser", "position_controller", "attitude_controller", "allocation")
-OPTIONAL_KINDS = ("diagnoser",)  # a config may leave these out
+KINDS = ("trajectory", "observer", "diagnoser", "fault_estimator", "supervisor", "position_controller",
+         "attitude_controller", "allocation")
+OPTIONAL_KINDS = ("diagnoser", "fault_estimator", "supervisor")  # a config may leave these out
 _REGISTRY: dict[str, dict[str, type]] = {k: {} for k in KINDS}
 
 
@@ -46,7 +47,8 @@ def _load_builtin() -> None:
     # Importing the packages runs their @register decorators.
     import importlib
 
-    for package in ("qfc.allocation", "qfc.controllers", "qfc.observers", "qfc.trajectory", "qfc.diagnosers"):
+    for package in ("qfc.allocation", "qfc.controllers", "qfc.observers", "qfc.trajectory", "qfc.diagnosers",
+                    "qfc.supervisor"):
         try:
             importlib.import_module(package)
         except ModuleNotFoundError as exc:

@@ -21,8 +21,8 @@ from qfc.config import ConfigError, Section, load_toml, merge, resolve
 
 PLANT_TABLES = ("plant", "mocap", "disturbances", "gusts", "faults")
 COMPANION_TABLES = (
-    "trajectory", "observer", "position_controller", "attitude_controller", "allocation", "actuators",
-    "diagnoser",
+    "vehicle", "trajectory", "observer", "position_controller", "attitude_controller", "allocation", "actuators",
+    "diagnoser", "fault_estimator", "supervisor",
 )
 
 

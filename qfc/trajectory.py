@@ -72,6 +72,7 @@ class Helix(Trajectory):
         super().__init__(n_vehicles)
         self.r, self.phase, self.omega = radius, phase, omega
         self.z_offset, self.z_terms, self.yaw = z_offset, z_terms, yaw
+        self.centre = np.zeros(2)  # the helix's axis (a landing "centre = trajectory" spirals into it)
 
     @classmethod
     def from_config(cls, s: Section, n: int = 1) -> Helix:
@@ -129,6 +130,7 @@ class Hover(Trajectory):
         super().__init__(n_vehicles)
         self.position = np.array(position, dtype=float)
         self.yaw = yaw
+        self.centre = self.position[:2]
 
     @classmethod
     def from_config(cls, s: Section, n: int = 1) -> Hover:
@@ -148,6 +150,7 @@ class TakeoffLanding(Trajectory):
                  ramp: float = 1.0, yaw: float = 0.0, n_vehicles: int = 1):
         super().__init__(n_vehicles)
         self.xy = np.array(position[:2], dtype=float)
+        self.centre = self.xy
         self.ground = float(position[2])
         self.terms = [(altitude / 2.0, t_takeoff, ramp), (-altitude / 2.0, t_land, ramp)]
         self.yaw = yaw

@@ -13,13 +13,21 @@ from qfc.sim import simulate
 
 VARIANTS = {
     "default": {},
+    "baseline": {"companion": "baseline"},
     "ntsmc+differentiator": {
+        "companion": "baseline",
         "trajectory": {"type": "helix47"},
         "position_controller": {"reference_derivatives": "differentiator"},
         "attitude_controller": {"type": "ntsmc", "gain_set": 1, "zeta": [0.3, 0.3, 0.003]},
     },
-    "sta": {"attitude_controller": {"type": "sta", "zeta": [0.3, 0.3, 0.003], "k1": [2.0, 2.0, 1.0]}},
+    "sta": {"companion": "baseline",
+            "attitude_controller": {"type": "sta", "zeta": [0.3, 0.3, 0.003], "k1": [2.0, 2.0, 1.0]}},
 }
+
+
+def variant_config(variant: str):
+    overrides = dict(VARIANTS[variant])
+    return companion_config(overrides.pop("companion", "default"), overrides)
 
 
 def measurement(t: float, n: int) -> Measurement:
@@ -34,7 +42,7 @@ def measurement(t: float, n: int) -> Measurement:
 def test_vehicles_of_a_batch_do_not_interact(params, variant):
     """Rows are independent, exactly: vehicle 3 flies vehicle 0's poses and gets vehicle 0's thrusts bit for
     bit; changing vehicle 2's poses changes no other row by a single bit."""
-    cfg, source = companion_config("default", VARIANTS[variant])
+    cfg, source = variant_config(variant)
     a, b = FlightStack(cfg, source, params, 4), FlightStack(cfg, source, params, 4)
     for k in range(600):
         t = 0.002 * k
@@ -55,7 +63,7 @@ def test_batch_of_vehicles_equals_single_vehicles(params, variant):
     """Row i of an N-vehicle stack is what a one-vehicle stack computes, to the last bits of the BLAS kernels
     (which differ with the batch size). Over longer runs the sign() terms of the sliding-mode laws amplify
     such last-bit differences (0.1 N after 2000 ticks), so the comparison covers the first 200 ticks."""
-    cfg, source = companion_config("default", VARIANTS[variant])
+    cfg, source = variant_config(variant)
     n = 3
     batch = FlightStack(cfg, source, params, n)
     singles = [FlightStack(cfg, source, params, 1) for _ in range(n)]

@@ -44,17 +44,17 @@ def test_fault_is_detected_isolated_and_identified(faulty_flight):
 
 
 def test_diagnoser_refuses_to_start_without_bounds(params):
-    cfg, src = companion_config("default", {"diagnoser": {"type": "reduced_ftsmo"}})
+    cfg, src = companion_config("baseline", {"diagnoser": {"type": "reduced_ftsmo"}})
     with pytest.raises(ConfigError, match="qfc calibrate"):
         FlightStack(cfg, src, params)
-    cfg, src = companion_config("default", {"diagnoser": {"type": "reduced_ftsmo", "bounds": "no_such_bounds"}})
+    cfg, src = companion_config("baseline", {"diagnoser": {"type": "reduced_ftsmo", "bounds": "no_such_bounds"}})
     with pytest.raises(ConfigError, match=r"no bounds file .*qfc calibrate"):
         FlightStack(cfg, src, params)
 
 
 def test_diagnoser_refuses_bounds_calibrated_with_other_settings(params):
     same = load_calibration("helix47_gusts", "test").settings["delta"]
-    cfg, src = companion_config("default", {"diagnoser": {"type": "reduced_ftsmo", "bounds": "helix47_gusts",
+    cfg, src = companion_config("baseline", {"diagnoser": {"type": "reduced_ftsmo", "bounds": "helix47_gusts",
                                                           "delta": same, "window": 0.5}})
     with pytest.raises(ConfigError, match="window: 0.5 differs"):
         FlightStack(cfg, src, params)
@@ -80,7 +80,7 @@ def test_calibrate_records_the_companion(tmp_path, params):
 
 
 def test_unknown_diagnoser_key_names_the_key(params):
-    cfg, src = companion_config("default", {"diagnoser": {"type": "reduced_ftsmo", "bounds": "helix47_gusts",
+    cfg, src = companion_config("baseline", {"diagnoser": {"type": "reduced_ftsmo", "bounds": "helix47_gusts",
                                                           "windwo": 1.0}})
     with pytest.raises(ConfigError, match="windwo"):
         FlightStack(cfg, src, params)

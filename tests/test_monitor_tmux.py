@@ -40,7 +40,8 @@ def test_monitor_shows_the_fields_and_vehicle_lost(children, plant, tmux):
     # COLUMNS/LINES from pytest's environment would override the pane's size
     tmux("new-session", "-d", "-s", "mon", "-x", "160", "-y", "48",
          f"cd {shlex.quote(os.getcwd())} && env -u COLUMNS -u LINES {monitor}")
-    fly = Child(["fly", "--scenario", "helix47_gusts", "--realtime", "--duration", "20", "--plant",
+    fly = Child(["fly", "--scenario", "helix47_gusts", "--config", "baseline",
+                 "--realtime", "--duration", "20", "--plant",
                  f"127.0.0.1:{port}", *zenoh_args, "--zenoh-listen", "tcp/127.0.0.1:0"], echo=False)
     children.append(fly)
 

@@ -23,7 +23,8 @@ def test_record_holds_every_sample_and_plot_makes_pngs(children, plant, tmp_path
     zenoh_args = ["--telemetry", "--vehicle", "rec", "--zenoh-connect", endpoint]
     sitl, port = plant("--scenario", "helix47_gusts", "--duration", "6", "--log", str(tmp_path / "truth.csv"),
                        *zenoh_args)
-    fly = Child(["fly", "--scenario", "helix47_gusts", "--duration", "6", "--plant", f"127.0.0.1:{port}",
+    fly = Child(["fly", "--scenario", "helix47_gusts", "--config", "baseline",
+                 "--duration", "6", "--plant", f"127.0.0.1:{port}",
                  *zenoh_args, "--zenoh-listen", "tcp/127.0.0.1:0"], echo=False)
     children.append(fly)
     assert fly.wait(90) == 0, fly.output

@@ -46,7 +46,8 @@ def test_every_key_at_its_rate_and_liveliness(children, plant, subscriber):
     endpoint, samples, alive, link = subscriber
     zenoh_args = ["--telemetry", "--vehicle", "qtest", "--zenoh-connect", endpoint]
     _, port = plant("--scenario", "helix47_gusts", "--realtime", "--duration", str(FLIGHT_S), *zenoh_args)
-    fly = Child(["fly", "--scenario", "helix47_gusts", "--realtime", "--duration", str(FLIGHT_S),
+    fly = Child(["fly", "--scenario", "helix47_gusts", "--config", "baseline",
+                 "--realtime", "--duration", str(FLIGHT_S),
                  "--plant", f"127.0.0.1:{port}", *zenoh_args, "--zenoh-listen", "tcp/127.0.0.1:0"], echo=False)
     children.append(fly)
     fly.wait_for(re.compile(r"telemetry on zenoh"), 30)

@@ -109,7 +109,7 @@ def test_every_key_carries_its_documented_fields_from_its_own_tick():
 
     sim.FlightStack = capture
     try:
-        simulate("helix47_gusts", duration=1.0, on_tick=on_tick)
+        simulate("helix47_gusts", duration=1.0, on_tick=on_tick, companion="baseline")
     finally:
         sim.FlightStack = original
     tele[0].close()

@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from qfc.config import Section
+from qfc.controllers.attitude import attitude_error
 from qfc.controllers.position import REFERENCE_KEYS, ReferenceAngleDerivatives, attitude_reference
 from qfc.messages import AttitudeReference, Measurement, Reference, StateEstimate
 from qfc.model import QBall2Params, w_eta
@@ -82,6 +83,6 @@ class AEMAttitude:
 
     def step(self, ref: AttitudeReference, est: StateEstimate, meas: Measurement, dt: float) -> np.ndarray:
         p = self.p
-        e_hat = np.concatenate([est.eta1 - ref.angles, est.eta2 - ref.rates], axis=1)
+        e_hat = np.concatenate([attitude_error(est.eta1, ref.angles), est.eta2 - ref.rates], axis=1)
         return p.inertia * (e_hat @ self.K.T - p.Xi * w_eta(est.eta2) + p.Lambda_eta * est.eta2
                             + ref.accelerations)

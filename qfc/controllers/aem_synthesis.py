@@ -351,7 +351,7 @@ def config_text(s: AEMSynthesis) -> str:
         'type = "inverse_mixer"',
         "",
         "[actuators]",
-        "rotor_bandwidth = 15.0   # as configs/companion/default.toml",
+        "rotor_bandwidth = 15.0   # as configs/companion/baseline.toml",
         "",
     ]
     return "\n".join(lines)

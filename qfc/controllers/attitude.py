@@ -2,7 +2,8 @@
 
     tau = J^-1 (tau_bar - Xi w_eta(eta2_hat) + Lambda_eta eta2_hat + eta_d'' - eta3_hat)   (11b)
 
-with e = eta1 - eta_d (measured angles, psi unwrapped) and eps = eta2_hat - eta_d'. Laws, per axis q:
+with e = eta1 - eta_d (measured angles, psi unwrapped, the yaw error wrapped to [-pi, pi)) and
+eps = eta2_hat - eta_d'. Laws, per axis q:
 
 - ``pid`` (14):   tau_bar = -(k1 int(e) + k2 e + k3 eps)           (minus-sign convention as (12))
 - ``sta`` (16):   s = eps + k1 e;  tau_bar = v - k2 [s]^(1/2);  v' = -k3 [s]^0            Table 1
@@ -156,6 +157,14 @@ LAWS: dict[str, type[AttitudeLaw]] = {
 }
 
 
+def attitude_error(eta1: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """e = eta1 - eta_d (N, 3) with the yaw error wrapped to [-pi, pi): after a rotor failure psi has turned many
+    times, and a vehicle that gets its yaw back turns the short way to psi_d."""
+    e = eta1 - angles
+    e[:, 2] = np.remainder(e[:, 2] + np.pi, 2.0 * np.pi) - np.pi
+    return e
+
+
 class AttitudeController:
     """(11b) around one of the laws."""
 
@@ -172,7 +181,7 @@ class AttitudeController:
 
     def step(self, ref: AttitudeReference, est: StateEstimate, meas: Measurement, dt: float) -> np.ndarray:
         p = self.p
-        e = meas.eta1 - ref.angles
+        e = attitude_error(meas.eta1, ref.angles)
         eps = est.eta2 - ref.rates
         tau_bar = self.law.step(e, eps, dt)
         return p.inertia * (

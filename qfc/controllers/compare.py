@@ -56,7 +56,8 @@ def load_spec(name: str | Path = DEFAULT_SPEC) -> CompareSpec:
     root = Section(raw, str(path))
     root.check_known({"compare", "controllers"})
     c = root.sub("compare")
-    c.check_known({"scenario", "trials", "t0", "window", "overrides"})
+    c.check_known({"scenario", "companion", "trials", "t0", "window", "overrides"})
+    default_companion = c.string("companion", None) if "companion" in c.table else None
     shared = c.sub("overrides").table  # merged into every entry that flies the scenario's companion
     ctl = root.sub("controllers")
     if not ctl.table:
@@ -68,6 +69,7 @@ def load_spec(name: str | Path = DEFAULT_SPEC) -> CompareSpec:
         companion = e.string("companion", None) if "companion" in e.table else None
         if companion is None:
             overrides = merge(shared, overrides)
+            companion = default_companion
         entries.append(ControllerEntry(key, companion, overrides, e.string("label", key)))
     return CompareSpec(c.string("scenario", "helix47_gusts"), c.integer("trials", 5, lo=1),
                        c.number("t0", 5.0, lo=0.0), c.number("window", 2.0, lo=0.0, lo_open=True), entries,

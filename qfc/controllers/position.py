@@ -9,7 +9,7 @@
 Sign convention: the gains are written positive and enter with a minus sign, so (13) reads
 [[0, 1, 0], [0, 0, 1], [-k_i, -k_p, -k_d]], Hurwitz iff k_i, k_p, k_d > 0 and k_p k_d > k_i. The
 thesis's printed hardware gains (k_i, k_p, k_d) = (0.006, 0.08, 0.06) fail that (0.0048 < 0.006);
-configs/companion/default.toml documents the gains used instead. Gains that are not Hurwitz are refused.
+configs/companion/baseline.toml documents the gains used instead. Gains that are not Hurwitz are refused.
 
 The reference angles' first and second derivatives (``reference_derivatives``), never raw finite differences
 of noisy signals:
@@ -28,7 +28,12 @@ of noisy signals:
   with ``differentiator_discretization`` "euler" or "implicit".
 - ``"none"``: phi*' = phi*'' = 0.
 
-psi_d's derivatives come from the trajectory. ``thrust_and_reference_angles`` (10) and
+psi_d's derivatives come from the trajectory. After a rotor failure the yaw is free (the reference's
+``yaw_free``): (66)-(67) put the measured psi in place of psi_d, and the vehicle spins, so the body-frame
+references rotate at psi'. In "nominal" mode those rows' derivatives are those of (67) along psi(t - s) =
+psi - psi' s (psi' the observer's) with nu = nu_d(t - s) + nu_fb(t): the feedback part of the virtual control,
+which the nominal derivatives leave out, is held over the three ticks but turns with the vehicle (phi*'' then
+carries the -psi'^2 phi* of a reference seen from a spinning body). ``thrust_and_reference_angles`` (10) and
 ``ReferenceAngleDerivatives`` are shared with the AEM position controller (qfc.controllers.aem).
 """
 
@@ -76,6 +81,7 @@ class ReferenceAngleDerivatives:
         self.initialized = False
         self.diff = SecondOrderDifferentiator(n_vehicles, 2, levant_gains(lipschitz), discretization)
         self._nominal: list[tuple[float, np.ndarray]] = []  # (dt to the previous sample, phi_d) for 3 ticks
+        self._nu_d: list[tuple[float, np.ndarray]] = []  # (dt to the previous sample, nu_d) for 3 ticks
         self._dt: float | None = None
         self._Phi = np.eye(2)
         self._Gam = np.zeros(2)
@@ -117,19 +123,22 @@ class ReferenceAngleDerivatives:
     def _nominal_derivatives(self, nominal: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Backward differences on a non-uniform grid of the last three nominal angles."""
         self._nominal = [*self._nominal[-2:], (dt, np.array(nominal, dtype=float))]
-        zero = np.zeros_like(nominal)
-        if len(self._nominal) < 2:
-            return zero, zero
-        h1, y1 = self._nominal[-2]
-        h0, y0 = self._nominal[-1]
-        rate = (y0 - y1) / h0
-        if len(self._nominal) < 3:
-            return rate, zero
-        y2 = self._nominal[-3][1]
-        prev_rate = (y1 - y2) / h1
-        acc = 2.0 * (rate - prev_rate) / (h0 + h1)
-        rate = rate + 0.5 * h0 * acc  # second-order accurate at the newest sample
-        return rate, acc
+        return backward_derivatives(self._nominal)
+
+    def remember_nominal_control(self, nu_d: np.ndarray, dt: float) -> None:
+        """Keep nu_d (N, 3) of the last three ticks for :meth:`rotating_derivatives`."""
+        self._nu_d = [*self._nu_d[-2:], (dt, np.array(nu_d, dtype=float))]
+
+    def rotating_derivatives(self, rows: np.ndarray, nu_fb: np.ndarray, yaw: np.ndarray, yaw_rate: np.ndarray,
+                             params: QBall2Params, max_tilt: float) -> tuple[np.ndarray, np.ndarray]:
+        """phi*', phi*'' (K, 2) of (67) for the vehicles ``rows`` whose yaw is free (module docstring)."""
+        samples, back = [], 0.0
+        for h, nu_d in reversed(self._nu_d):
+            nu = nu_d[rows] + nu_fb
+            samples.append((h, thrust_and_reference_angles(nu, yaw - yaw_rate * back, params, max_tilt)[1]))
+            back += h
+        return backward_derivatives(samples[::-1])
+
 
     @classmethod
     def from_config(cls, s: Section, n: int, default: str = "nominal") -> ReferenceAngleDerivatives:
@@ -140,6 +149,24 @@ class ReferenceAngleDerivatives:
             s.number("differentiator_lipschitz", 20.0, lo=0.0, lo_open=True),
             s.string("differentiator_discretization", "euler", choices=DISCRETIZATIONS),
         )
+
+
+def backward_derivatives(samples: list[tuple[float, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """First and second derivatives at the newest of up to three samples [(dt to the previous sample, y), ...]
+    (oldest first) on a non-uniform grid; second-order accurate with three."""
+    zero = np.zeros_like(samples[-1][1])
+    if len(samples) < 2:
+        return zero, zero
+    h1, y1 = samples[-2]
+    h0, y0 = samples[-1]
+    rate = (y0 - y1) / h0
+    if len(samples) < 3:
+        return rate, zero
+    y2 = samples[-3][1]
+    prev_rate = (y1 - y2) / h1
+    acc = 2.0 * (rate - prev_rate) / (h0 + h1)
+    rate = rate + 0.5 * h0 * acc  # second-order accurate at the newest sample
+    return rate, acc
 
 
 def pid_is_hurwitz(ki: float, kp: float, kd: float) -> bool:
@@ -205,7 +232,12 @@ def attitude_reference(nu: np.ndarray, ref: Reference, params: QBall2Params, max
     if derivatives.mode == "nominal":
         nu_d = ref.acceleration + params.Lambda_xi * ref.velocity
         nominal = thrust_and_reference_angles(nu_d, ref.yaw, params, max_tilt)[1]
+        derivatives.remember_nominal_control(nu_d, dt)
     angle, rate, acc = derivatives.step(tilt, dt, nominal)
+    if nominal is not None and ref.yaw_free is not None and np.any(ref.yaw_free):
+        rows = np.flatnonzero(ref.yaw_free)
+        rate[rows], acc[rows] = derivatives.rotating_derivatives(rows, nu[rows] - nu_d[rows], ref.yaw[rows],
+                                                                 ref.yaw_rate[rows], params, max_tilt)
     n = len(thrust)
     angles, rates, accs = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
     angles[:, :2], rates[:, :2], accs[:, :2] = angle, rate, acc

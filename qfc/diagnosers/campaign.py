@@ -117,28 +117,40 @@ def diagnoser_settings(scenario: str) -> tuple[dict[str, Any], str]:
     return _settings(scn, _companion(scn))
 
 
-def calibrate(scenario: str, flights: int, seed0: int, margin: float, out: Path | None, jobs: int = 1,
+def calibrate(scenarios: str | list[str], flights: int, seed0: int, margin: float, out: Path | None, jobs: int = 1,
               duration: float | None = None) -> int:
-    """Fly ``flights`` fault-free seeded flights and write the bounds (41) and D (40)."""
-    scn = load_scenario(scenario)
-    if scn.plant_overrides.get("faults"):
-        raise ConfigError(f"{scn.source} faults: calibration needs fault-free flights; use the scenario's "
-                          "fault-free twin")
+    """Fly ``flights`` fault-free seeded flights of each scenario and write the bounds (41) and D (40) that cover
+    them all (several scenarios: e.g. the same flight under each mirrored disturbance set; they must fly the
+    same companion)."""
+    names = [scenarios] if isinstance(scenarios, str) else list(scenarios)
+    scns = [load_scenario(name) for name in names]
+    for scn in scns:
+        if scn.plant_overrides.get("faults"):
+            raise ConfigError(f"{scn.source} faults: calibration needs fault-free flights; use the scenario's "
+                              "fault-free twin")
+    scn = scns[0]
     companion = _companion(scn)
+    for other in scns[1:]:
+        if flatten(_companion(other)) != flatten(companion):
+            raise ConfigError(f"{other.source}: flies another companion than {scn.source}; one bounds file "
+                              "belongs to one companion")
     settings, bounds_name = _settings(scn, companion)
     if out is None:
         if not bounds_name:
             raise ConfigError(f"{scn.source} [diagnoser] bounds: missing; name the bounds file there or give --out")
         out = CONFIG_DIR / "diagnoser" / f"{Path(bounds_name).stem}.toml"
     seeds = list(range(seed0, seed0 + flights))
-    print(f"qfc calibrate: {scn.name}, {flights} fault-free flights (seeds {seeds[0]}..{seeds[-1]}), "
-          f"{duration or scn.duration:g} s each; residual monitor only (no bounds needed)", flush=True)
-    runs = fly_seeds(scenario, seeds, {"diagnoser": {"type": "residuals"}}, jobs, duration)
+    runs: list[Flight] = []
+    for name, s in zip(names, scns, strict=True):
+        print(f"qfc calibrate: {s.name}, {flights} fault-free flights (seeds {seeds[0]}..{seeds[-1]}), "
+              f"{duration or s.duration:g} s each; residual monitor only (no bounds needed)", flush=True)
+        runs += fly_seeds(name, seeds, {"diagnoser": {"type": "residuals"}}, jobs, duration)
     per_flight, lo, hi = observed_extremes(((f.t, f.filtered) for f in runs), settings["start_time"])
     bounds = widen(lo, hi, margin)
+    command = f"qfc calibrate {' '.join(names)} --flights {flights} --seed0 {seed0} --margin {margin:g}"
     cal = Calibration(bounds, lo, hi, margin, settings, {
-        "command": f"qfc calibrate {scenario} --flights {flights} --seed0 {seed0} --margin {margin:g}",
-        "scenario": scn.name, "flights": flights, "seeds": seeds, "duration": duration or scn.duration,
+        "command": command, "scenario": ", ".join(s.name for s in scns), "flights": flights * len(scns),
+        "seeds": seeds, "duration": duration or scn.duration,
         "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}, flatten(companion))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(cal.to_toml())

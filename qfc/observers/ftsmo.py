@@ -71,6 +71,11 @@ class FTSMO:
         self.hosm.step(y, u, dt)
         return self.estimate()
 
+    def shift_disturbance(self, shift: np.ndarray) -> None:
+        """Add ``shift`` (N, 6) to the disturbance identifications (xi3_hat, eta3_hat): the supervisor's bumpless
+        transfer when it moves part of what they identified into the model input (a loss it accommodates)."""
+        self.hosm.z3 = self.hosm.z3 + shift
+
     def estimate(self) -> StateEstimate:
         h = self.hosm
         return StateEstimate(h.z1[:, 0:3], h.z2[:, 0:3], h.z3[:, 0:3], h.z1[:, 3:6], h.z2[:, 3:6], h.z3[:, 3:6])

@@ -86,6 +86,9 @@ class GSTO:
         self.z1 = z1
         return self.estimate()
 
+    def shift_disturbance(self, shift: np.ndarray) -> None:
+        """(25) identifies no disturbance: nothing to move (qfc.observers.ftsmo.FTSMO.shift_disturbance)."""
+
     def estimate(self) -> StateEstimate:
         z1, z2, zero = self.z1, self.z2, self._zeros
         return StateEstimate(z1[:, 0:3], z2[:, 0:3], zero, z1[:, 3:6], z2[:, 3:6], zero)

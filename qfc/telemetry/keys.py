@@ -22,12 +22,14 @@ KEY_RATES = {
     "thrust": "state",
     "residuals": "state",
     "fd": "state",
+    "supervisor": "state",
     "mode": "health",
     "loop": "health",
     "truth": "state",
 }
 COMPANION_KEYS = ("state", "reference", "estimate", "thrust", "mode", "loop")
 DIAGNOSER_KEYS = ("residuals", "fd")
+SUPERVISOR_KEYS = ("supervisor",)
 PLANT_KEYS = ("truth",)
 
 
@@ -80,6 +82,14 @@ FIELDS: dict[str, dict[str, dict[str, Any]]] = {
     "residuals": {"residuals": _vec(4), "filtered": _vec(4),
                   "thresholds": {"anyOf": [_vec(4), {"type": "null"}]}},
     "fd": {"detected": _BOOL, "alarms": _vec(4, _BOOL), "fault_estimate": _vec(4), "loe_estimate": _vec(4)},
+    # The supervisor's decision (qfc/supervisor): the rotor given up (0: none), the accommodated LOE, the
+    # averaged constraint margins (69) (rad/s^2, null unless a rotor has failed) and (71) roll, pitch (rad/s),
+    # and the fast abrupt-change estimator's hypothesis (null fields without one).
+    "supervisor": {"mode": _STR, "failed_rotor": {"type": "integer"}, "loe": _vec(4),
+                   "margins": _vec(3, {"anyOf": [_NUM, {"type": "null"}]}),
+                   "fast_loe": {"anyOf": [_vec(4), {"type": "null"}]},
+                   "fast_suspected": {"anyOf": [_vec(4, _BOOL), {"type": "null"}]},
+                   "fast_statistic": {"anyOf": [_NUM, {"type": "null"}]}},
     "mode": {"mode": _STR, "armed": _BOOL, "reason": _STR, "since": {"anyOf": [_NUM, {"type": "null"}]},
              "diagnoser": {"anyOf": [_STR, {"type": "null"}]}},
     "loop": {"ticks": {"type": "integer"}, "latency_us": {"type": "object"}, "missed_deadlines": {"type": "integer"},

@@ -1,23 +1,19 @@
 """The flight mode that telemetry and the GCS view report.
 
-There is no supervisor yet: a stack that carries ``supervisor`` with ``mode`` and ``reason`` attributes is
-reported as such; otherwise the mode is "disarmed" until the companion answers its first pose, then
-"nominal".
+A stack with a supervisor (qfc.supervisor) reports the supervisor's mode and the reason of its last transition
+once the companion is armed; otherwise the mode is "disarmed" until the companion answers its first pose, then
+"nominal". The HEARTBEAT custom_mode numbers are qfc.supervisor.modes.MODE_NUMBERS.
 """
 
 from __future__ import annotations
 
-# MAVLink HEARTBEAT custom_mode numbers of the modes (unknown modes get 255).
-MODE_NUMBERS = {"disarmed": 0, "nominal": 1, "fault_detected": 2, "accommodating": 3, "rotor_failure": 4,
-                "landing": 5}
-
 
 def current_mode(stack, companion) -> tuple[str, str]:
     """(mode, reason of the last transition)."""
-    sup = getattr(stack, "supervisor", None)
-    if sup is not None and hasattr(sup, "mode"):
-        return (str(sup.mode), str(getattr(sup, "reason", "")))
     armed = companion.armed if companion is not None else True
+    sup = getattr(stack, "supervisor", None)
+    if sup is not None and armed:
+        return (str(sup.mode), str(sup.reason))
     if armed:
         return ("nominal", "armed: answering poses (no supervisor)")
     return ("disarmed", "waiting for the first pose")

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from qfc.supervisor.modes import MODES
 from qfc.telemetry import keys
 from qfc.telemetry.mode import current_mode
 from qfc.telemetry.queue import BackgroundQueue
@@ -51,7 +52,18 @@ _FD_LAYOUT: list[tuple[str, str, int, Callable[[Any], np.ndarray]]] = [
     ("fd", "fault_estimate", 4, lambda d: d.fault_estimate),
     ("fd", "loe_estimate", 4, lambda d: d.loe_estimate),
 ]
-_BOOL_FIELDS = {("thrust", "saturated"), ("fd", "detected"), ("fd", "alarms")}
+_SUPERVISOR_LAYOUT: list[tuple[str, str, int, Callable[[Any], np.ndarray]]] = [
+    ("supervisor", "mode", 1, lambda r: r.decision.mode),
+    ("supervisor", "failed_rotor", 1, lambda r: r.decision.failed_rotor),
+    ("supervisor", "loe", 4, lambda r: r.decision.loe),
+    ("supervisor", "margins", 3, lambda r: r.decision.margins),
+]
+_FAST_LAYOUT: list[tuple[str, str, int, Callable[[Any], np.ndarray]]] = [
+    ("supervisor", "fast_loe", 4, lambda f: f.loe),
+    ("supervisor", "fast_suspected", 4, lambda f: f.suspected),
+    ("supervisor", "fast_statistic", 1, lambda f: f.statistic),
+]
+_BOOL_FIELDS = {("thrust", "saturated"), ("fd", "detected"), ("fd", "alarms"), ("supervisor", "fast_suspected")}
 _TRUTH_FIELDS = [("position", 1, 4), ("velocity", 4, 7), ("attitude", 7, 10), ("rates", 10, 13),
                  ("thrust_cmd", 13, 17), ("thrust_delivered", 17, 21), ("loe", 21, 25), ("d_xi", 25, 28),
                  ("d_eta", 28, 31)]
@@ -135,7 +147,7 @@ class CompanionTelemetry:
     """Tap of the companion's loop that publishes qfc/<vehicle>/{state,...,loop} (keys.py).
 
     ``companion`` (a qfc.loop.Companion, optional) provides loop health, wire counters and the armed state;
-    the stack may carry a ``supervisor`` with ``mode`` and ``reason`` attributes, which /mode then reports.
+    with a supervisor in the stack, /mode reports its mode and /supervisor its decisions.
     """
 
     def __init__(self, stack, cfg: TelemetryConfig, settings: SessionSettings, vehicles: list[str] | None = None,
@@ -173,7 +185,12 @@ class CompanionTelemetry:
             fields = [g(record).tolist() for g in self._getters]
             d = record.diagnosis
             fd = [g(d).tolist() for g in self._fd_getters] if d is not None else None
-            self.queue.put(("state", t, time.time(), self.state_seq, fields, fd))
+            sup = None
+            if record.decision is not None:
+                f = record.fault_estimate
+                sup = ([g(record).tolist() for *_, g in _SUPERVISOR_LAYOUT],
+                       None if f is None else [g(f).tolist() for *_, g in _FAST_LAYOUT])
+            self.queue.put(("state", t, time.time(), self.state_seq, fields, fd, sup))
             self.state_seq += 1
             mode = self._current_mode(t)
             if mode[:2] != self.mode[:2]:
@@ -215,6 +232,8 @@ class CompanionTelemetry:
                     if item[5] is not None:
                         unpack_fields(item[5], _FD_LAYOUT, i, out)
                         out["residuals"]["thresholds"] = self.thresholds[i] if self.thresholds else None
+                    if item[6] is not None:
+                        self._supervisor_fields(item[6], i, out)
                     for name, fields in out.items():
                         self.sink.put(keys.key(v, name), {**common, **fields})
                 elif kind == "mode":
@@ -224,6 +243,19 @@ class CompanionTelemetry:
                                                      "since": since, "diagnoser": self.diagnoser_name})
                 elif kind == "loop":
                     self.sink.put(keys.key(v, "loop"), {**common, **self.loop_health()})
+
+    @staticmethod
+    def _supervisor_fields(sup: tuple, i: int, out: dict[str, dict[str, Any]]) -> None:
+        decision, fast = sup
+        unpack_fields(decision, _SUPERVISOR_LAYOUT, i, out)
+        s = out["supervisor"]
+        s["mode"] = MODES[int(s["mode"])]
+        s["failed_rotor"] = int(s["failed_rotor"])
+        s["margins"] = [None if not np.isfinite(m) else m for m in s["margins"]]
+        if fast is None:
+            s.update(fast_loe=None, fast_suspected=None, fast_statistic=None)
+        else:
+            unpack_fields(fast, _FAST_LAYOUT, i, out)
 
     def loop_health(self) -> dict[str, Any]:
         c = self.companion
@@ -251,7 +283,8 @@ class CompanionTelemetry:
                 "modules": dict(getattr(self.stack, "modules", {})),
                 "mode": {"mode": mode, "reason": reason, "since": since},
                 "rates_hz": {"state": self.cfg.state_rate_hz, "health": self.cfg.health_rate_hz},
-                "keys": [*keys.COMPANION_KEYS, *(keys.DIAGNOSER_KEYS if self.diagnoser_name else ())],
+                "keys": [*keys.COMPANION_KEYS, *(keys.DIAGNOSER_KEYS if self.diagnoser_name else ()),
+                         *(keys.SUPERVISOR_KEYS if getattr(self.stack, "supervisor", None) is not None else ())],
                 "counters": {**self.loop_health(), "published": self.sink.published}}
 
     def summary(self) -> str:

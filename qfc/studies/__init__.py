@@ -1,0 +1,1 @@
+"""Studies: seeded flights, their scoring and the reports built on them."""

@@ -1,0 +1,358 @@
+"""The fault-tolerance supervisor: turns diagnosis into fault accommodation (Ch. 4), rotor-failure control
+(Ch. 5) and emergency landing, and owns the flight mode (qfc.supervisor.modes).
+
+Every tick, per vehicle, between the diagnoser and the controllers (:meth:`Supervisor.decide`):
+
+1. What to compensate. The loss of effectiveness gamma_i to accommodate comes from
+   - the fast abrupt-change estimator (qfc.diagnosers.abrupt), where it suspects rotor i: the first reaction,
+     some 50-80 ms after an onset that would tip the vehicle before the Ch. 3 diagnoser answers;
+   - otherwise the Ch. 3 diagnoser's identification (45), where its alarm A_i is up (small faults the fast
+     estimator does not see; and ``loe_source = "identification"``, the thesis's FAC, uses only this).
+   A newly accommodated rotor's gamma moves to its target at ``loe_rate`` per second; after that it follows
+   the target through a first-order lag (``loe_time_constant``), still rate-limited.
+2. Rotor failure. A rotor whose target reaches ``failure_loe`` is given up (mode rotor_failure): Algorithm 3
+   on (11b)'s moments (qfc.controllers.rotor_failure.algorithm3), the three-rotor allocation (qfc.allocation),
+   (66)-(67) with the measured psi (the reference's ``yaw_free``), and the observer fed with the thrusts the
+   rotors deliver (63), Remark 2 (the loop does this for every accommodated gamma). Given up until the Ch. 3
+   diagnoser, having raised the alarm for that rotor, has had it down ``release_time`` s (the allocation keeps
+   commanding the failed rotor a small thrust so that a rotor that comes back shows); a failure that the Ch. 3
+   diagnoser never confirmed stays given up.
+3. Emergency landing (qfc.supervisor.landing), started by a GCS's MAV_CMD_NAV_LAND (:meth:`request_land`), by
+   a rotor failure when ``land_on_failure`` (Case 3), or by the constraint monitors (:meth:`monitor`): the
+   margins of (69) for the failed rotor and of (71) (qfc.controllers.rotor_failure.constraint_margins), each
+   averaged over ``margin_window`` s; one below minus its tolerance for ``violation_hold`` s starts the landing.
+   Touchdown (the estimated height within ``touchdown_height`` of the floor, descending slower than
+   ``touchdown_speed``, the descent reference nearly done) ends in mode landed, the thrusts ramped to zero.
+
+Hand-overs between allocations (four rotors <-> three) are cross-faded linearly over ``blend_time``;
+the accommodated gamma moves continuously (above); the spin-down after touchdown is a linear ramp.
+Every transition has a reason (rotor, source, numbers) in ``reasons`` and in ``events``.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from qfc.config import Section
+from qfc.controllers.rotor_failure import algorithm3, constraint_margins
+from qfc.diagnosers.reduced_ftsmo import zeta_diagonal
+from qfc.messages import (
+    AttitudeReference,
+    Diagnosis,
+    FaultEstimate,
+    Measurement,
+    Reference,
+    RotorThrusts,
+    StateEstimate,
+    SupervisorDecision,
+    Wrench,
+)
+from qfc.model import QBall2Params, g_xi, mixer_matrix
+from qfc.registry import register
+from qfc.supervisor.landing import LandingSettings, SpiralLanding
+from qfc.supervisor.modes import ACCOMMODATING, EMERGENCY_LANDING, LANDED, MODES, NOMINAL, ROTOR_FAILURE
+
+LOE_SOURCES = ("fast", "identification")
+
+
+@dataclass(frozen=True)
+class SupervisorSettings:
+    accommodation: bool = True  # FAC (52) on partial losses
+    rotor_failure: bool = True  # Ch. 5 control of a failed rotor
+    loe_source: str = "fast"  # "fast": abrupt-change estimator first, else (45); "identification": (45) only
+    failure_loe: float = 0.8  # gamma at which a rotor is given up
+    loe_time_constant: float = 0.1  # s, first-order lag of the accommodated gamma once it is accommodated
+    loe_rate: float = 50.0  # 1/s, its largest rate of change
+    release_time: float = 1.0  # s the Ch. 3 alarm must stay down before a given-up rotor is taken back
+    blend_time: float = 0.04  # s, cross-fade between the four- and three-rotor allocations
+    auto_land: bool = True  # land when a constraint (69), (71) stays violated
+    land_on_failure: bool = False  # land as soon as a rotor fails (Case 3)
+    margin_window: float = 0.2  # s, time constant of the margins' average
+    tolerance_69: float = 0.5  # rad/s^2: (69) counts as violated below minus this
+    tolerance_71: float = 0.0  # rad/s
+    violation_hold: float = 0.3  # s
+    ground_height: float = 0.1  # m above the floor below which no fault is acted on
+
+    @classmethod
+    def from_config(cls, s: Section) -> SupervisorSettings:
+        d = cls()
+        return cls(
+            s.boolean("accommodation", d.accommodation),
+            s.boolean("rotor_failure", d.rotor_failure),
+            s.string("loe_source", d.loe_source, choices=LOE_SOURCES),
+            s.number("failure_loe", d.failure_loe, lo=0.1, hi=1.0),
+            s.number("loe_time_constant", d.loe_time_constant, lo=0.0),
+            s.number("loe_rate", d.loe_rate, lo=0.0, lo_open=True),
+            s.number("release_time", d.release_time, lo=0.0),
+            s.number("blend_time", d.blend_time, lo=0.0),
+            s.boolean("auto_land", d.auto_land),
+            s.boolean("land_on_failure", d.land_on_failure),
+            s.number("margin_window", d.margin_window, lo=0.0),
+            s.number("tolerance_69", d.tolerance_69, lo=0.0),
+            s.number("tolerance_71", d.tolerance_71, lo=0.0),
+            s.number("violation_hold", d.violation_hold, lo=0.0),
+            s.number("ground_height", d.ground_height, lo=0.0),
+        )
+
+
+@register("supervisor", "fault_tolerant")
+class Supervisor:
+    def __init__(self, params: QBall2Params, n_vehicles: int, dt: float, settings: SupervisorSettings,
+                 landing: LandingSettings, trajectory_centre: np.ndarray | None = None):
+        self.p = params
+        self.n = n_vehicles
+        self.dt = dt
+        self.s = settings
+        self.landing = SpiralLanding(landing, n_vehicles)
+        self.trajectory_centre = np.zeros(2) if trajectory_centre is None else trajectory_centre
+        self.modes = np.full(n_vehicles, NOMINAL)
+        self.since = np.zeros(n_vehicles)
+        self.reasons = ["no fault acted on"] * n_vehicles
+        self.events: list[tuple[float, int, str, str]] = []  # (t, vehicle, mode, reason) of every transition
+        self.loe = np.zeros((n_vehicles, 4))  # accommodated gamma
+        self._attack = np.zeros((n_vehicles, 4), dtype=bool)  # rising to a new target at the rate limit
+        self._target = np.zeros((n_vehicles, 4))  # the gamma it is heading for
+        self.failed = np.zeros(n_vehicles, dtype=int)
+        self._quiet = np.zeros(n_vehicles)  # s the failed rotor's alarm has been down
+        self._confirmed = np.zeros(n_vehicles, dtype=bool)  # the Ch. 3 diagnoser has raised the failed rotor's alarm
+        self.margins = np.full((n_vehicles, 3), np.nan)  # averaged (69), (71) margins
+        self._violated = np.zeros(n_vehicles)  # s a constraint has been violated
+        self.touchdown = np.full(n_vehicles, np.nan)  # t of touchdown
+        # Hand-over cross-fade: the allocation settings being faded out, and since when.
+        self._from_loe = np.zeros((n_vehicles, 4))
+        self._from_failed = np.zeros(n_vehicles, dtype=int)
+        self._blend_start = np.full(n_vehicles, -np.inf)
+        self._prev_failed = np.zeros(n_vehicles, dtype=int)
+        self._prev_loe = np.zeros((n_vehicles, 4))
+        self._shift_loe = np.zeros((n_vehicles, 4))  # gamma the observer's model had at the last transfer
+        self._shift_suspected = np.zeros((n_vehicles, 4), dtype=bool)
+        self._shift_failed = np.zeros(n_vehicles, dtype=int)
+        self._MT = mixer_matrix(params).T
+        self._lock = threading.Lock()
+        self._land_requests: list[str] = []  # from other threads (the GCS view); read on the next tick
+        self.last: SupervisorDecision | None = None
+
+    @classmethod
+    def from_config(cls, s: Section, params: QBall2Params, n: int, dt: float) -> Supervisor:
+        s.check_known({"type", *SupervisorSettings.__dataclass_fields__, "landing"})
+        return cls(params, n, dt, SupervisorSettings.from_config(s), LandingSettings.from_config(s.sub("landing")))
+
+    # ------------------------------------------------------------------ any thread
+    def request_land(self, source: str) -> str | None:
+        """Ask every vehicle to land (thread-safe); returns why it is refused, or None if accepted."""
+        if np.all(self.modes >= EMERGENCY_LANDING):
+            return "already " + MODES[int(self.modes.min())]
+        with self._lock:
+            self._land_requests.append(source)
+        return None
+
+    @property
+    def mode(self) -> str:
+        """Vehicle 0's mode name (telemetry, the GCS view)."""
+        return MODES[int(self.modes[0])]
+
+    @property
+    def reason(self) -> str:
+        return self.reasons[0]
+
+    # ------------------------------------------------------------------ loop thread
+    def decide(self, meas: Measurement, est: StateEstimate, diagnosis: Diagnosis, fast: FaultEstimate | None,
+               ref: Reference, dt: float) -> SupervisorDecision:
+        s, t = self.s, meas.t
+        with self._lock:
+            requests, self._land_requests = self._land_requests, []
+        flying = self.modes < EMERGENCY_LANDING
+        # 1. The gamma to accommodate.
+        alarms = diagnosis.alarms
+        target = np.where(alarms, diagnosis.loe_estimate, 0.0)
+        source = np.where(alarms, 1, 0)  # 0 none, 1 identification (45), 2 fast estimate
+        if fast is not None and s.loe_source == "fast":
+            target = np.where(fast.suspected, fast.loe, target)
+            source = np.where(fast.suspected, 2, source)
+        if not s.accommodation:
+            target = np.where(target >= s.failure_loe, target, 0.0)
+        # On (or just above) the floor the floor's reaction upsets every residual: no fault is acted on there.
+        airborne = est.xi1[:, 2] > self.landing.s.floor + s.ground_height
+        target = np.where(airborne[:, None], target, 0.0)
+        # 2. Rotor failure: a single rotor at failure_loe is given up; it is taken back when the Ch. 3 alarm
+        # for it has been down release_time.
+        gone = (target >= s.failure_loe) & s.rotor_failure
+        new_failure = flying & (self.failed == 0) & (gone.sum(axis=1) == 1)
+        for v in np.flatnonzero(new_failure):
+            r = int(np.flatnonzero(gone[v])[0]) + 1
+            self.failed[v] = r
+            self._transition(v, ROTOR_FAILURE, t, f"rotor {r} given up: LOE {target[v, r - 1]:.2f} "
+                                                  f"({_SOURCE[source[v, r - 1]]})")
+            if s.land_on_failure:
+                self._begin_landing(np.array([v]), t, meas, f"rotor {r} failed: landing at once")
+        holding = (self.failed > 0) & flying
+        failed_alarm = alarms[np.arange(self.n), np.maximum(self.failed, 1) - 1]
+        self._confirmed |= holding & failed_alarm
+        self._quiet = np.where(holding & self._confirmed & ~failed_alarm, self._quiet + dt, 0.0)
+        back = holding & (self._quiet >= s.release_time) & ~gone.any(axis=1)
+        for v in np.flatnonzero(back):
+            r = int(self.failed[v])
+            self.failed[v] = 0
+            self._confirmed[v] = False
+            self._transition(v, NOMINAL, t, f"rotor {r} back: alarm A{r} down {s.release_time:g} s")
+        # While landing the fault picture is frozen (ground contact upsets every residual).
+        target = np.where(flying[:, None], target, self.loe)
+        given_up = np.flatnonzero(self.failed > 0)
+        target[given_up] = 0.0  # with three rotors left, partial losses of the others are not compensated
+        target[given_up, self.failed[given_up] - 1] = 1.0
+        # A rotor newly accommodated moves to its target at the rate limit (the first reaction); after that the
+        # accommodated gamma follows a first-order lag (the estimates are noisy, and every move of gamma moves
+        # the observer's disturbance estimate with it), also rate-limited. A given-up rotor jumps to 1: the
+        # cross-fade of the allocations smooths that hand-over.
+        step = target - self.loe
+        self._attack = (self._attack | ((self.loe == 0) & (target > 0))) & (target > 0)
+        self._attack &= self.loe < target  # reached: from now on the lag
+        if s.loe_time_constant > 0:
+            step = np.where(self._attack, step, step * min(1.0, dt / s.loe_time_constant))
+        step = np.clip(step, -s.loe_rate * dt, s.loe_rate * dt)
+        self._target = target
+        self.loe = np.where(self.failed[:, None] > 0, target, self.loe + step)
+        self.loe[self.loe < 1e-4] = 0.0
+        # 3. Landing requests, touchdown.
+        if requests and np.any(flying):
+            self._begin_landing(np.flatnonzero(flying), t, meas, f"landing commanded ({requests[-1]})")
+        self._check_touchdown(t, est)
+        # Mode of the vehicles still flying.
+        for v in np.flatnonzero(self.modes < EMERGENCY_LANDING):
+            if self.failed[v]:
+                continue
+            accommodated = np.flatnonzero(self.loe[v] > 0)
+            if accommodated.size and self.modes[v] == NOMINAL:
+                i = int(np.argmax(self.loe[v] if target[v].max() <= 0 else target[v]))
+                self._transition(v, ACCOMMODATING, t, f"rotor {i + 1} LOE {target[v, i]:.2f} "
+                                                      f"({_SOURCE[source[v, i]]})")
+            elif not accommodated.size and self.modes[v] == ACCOMMODATING:
+                self._transition(v, NOMINAL, t, "no fault left to accommodate")
+        reference = self.landing.reference(t, ref)
+        free = self.failed > 0
+        if np.any(free):
+            if reference is ref:
+                reference = Reference(ref.position, ref.velocity, ref.acceleration, ref.yaw.copy(),
+                                      ref.yaw_rate.copy(), ref.yaw_acceleration.copy())
+            reference.yaw[free] = meas.eta1[free, 2]
+            reference.yaw_rate[free] = est.eta2[free, 2]
+            reference.yaw_acceleration[free] = 0.0
+            reference.yaw_free = free.copy()
+        self.last = SupervisorDecision(self.modes.copy(), self.failed.copy(), self.loe.copy(), self.margins.copy(),
+                                       reference)
+        return self.last
+
+    def disturbance_shift(self, meas: Measurement, est: StateEstimate, fast: FaultEstimate | None,
+                          thrust: np.ndarray) -> np.ndarray | None:
+        """Bumpless transfer for the observer, (N, 6) to add to (xi3_hat, eta3_hat), or None for nothing.
+
+        The observer is fed the thrusts the rotors deliver with the accommodated losses, (1 - gamma) T (63),
+        so what it had identified of a loss as a disturbance must leave its estimate when the loss enters the
+        model: a rise of gamma by dgamma raises (xi3_hat, eta3_hat) by the wrench of dgamma T
+        (g_xi sum(dgamma T)/m, J M(dgamma T)), and the sum of model and estimate stays continuous. Its sliding
+        modes identify a step no faster than K3 (1.1 delta-bar), so when the fast estimator raises or drops a
+        suspicion, or a rotor is given up or taken back, the estimate holds some part of the loss, or of what
+        the accommodation did meanwhile, not the loss: there,
+        the z, phi, theta, psi channels are set to the fast estimator's baseline, the disturbance it saw before
+        the onset (under the fault hypothesis, the disturbance that is left), less the part of the loss that the
+        rate-limited gamma does not model yet (the transfers of the next ticks move it in).
+        ``thrust``: the healthy-rotor expectation.
+        """
+        d_gamma = self.loe - self._shift_loe
+        self._shift_loe = self.loe.copy()
+        edges = np.zeros(self.n, dtype=bool)
+        if fast is not None:
+            edges = np.any(fast.suspected != self._shift_suspected, axis=1) | (self.failed != self._shift_failed)
+            edges &= self.modes < EMERGENCY_LANDING
+            self._shift_suspected = fast.suspected.copy()
+        self._shift_failed = self.failed.copy()
+        if not np.any(d_gamma) and not np.any(edges):
+            return None
+        wrench = (d_gamma * thrust) @ self._MT  # (sum f, tau) of the newly modelled loss
+        shift = np.zeros((self.n, 6))
+        shift[:, 0:3] = g_xi(meas.eta1) * (wrench[:, 0] / self.p.mass)[:, None]
+        shift[:, 3:6] = self.p.J_inv * wrench[:, 1:4]
+        rows = np.flatnonzero(edges)
+        if rows.size:
+            baseline = fast.unexplained[rows] - fast.change[rows]  # the disturbance before the onset
+            unmodelled = (self._target[rows] - self.loe[rows]) * thrust[rows]  # the rest of the loss, still to come
+            residual = baseline - zeta_diagonal(self.p, meas.eta1[rows]) * (unmodelled @ self._MT)
+            shift[rows, 2] = residual[:, 0] - est.xi3[rows, 2]
+            shift[rows, 3:6] = residual[:, 1:] - est.eta3[rows]
+        return shift
+
+    def constrain(self, torque: np.ndarray) -> np.ndarray:
+        """Algorithm 3 for the vehicles with a failed rotor."""
+        return algorithm3(torque, self.failed) if np.any(self.failed) else torque
+
+    def allocate(self, allocation, wrench: Wrench, t: float) -> RotorThrusts:
+        """The allocation for this tick's decision, cross-faded at hand-overs and spun down after touchdown."""
+        changed = self.failed != self._prev_failed
+        if np.any(changed):
+            self._from_loe[changed] = self._prev_loe[changed]
+            self._from_failed[changed] = self._prev_failed[changed]
+            self._blend_start[changed] = t
+        out = allocation.step(wrench, 1.0 - self.loe, self.failed)
+        weight = np.clip((t - self._blend_start) / max(self.s.blend_time, 1e-9), 0.0, 1.0)
+        fading = np.flatnonzero(weight < 1.0)
+        if fading.size:
+            old = allocation.step(Wrench(wrench.thrust[fading], wrench.torque[fading]),
+                                  1.0 - self._from_loe[fading], self._from_failed[fading])
+            w = weight[fading, None]
+            out.thrust[fading] = (1.0 - w) * old.thrust + w * out.thrust[fading]
+        down = ~np.isnan(self.touchdown)
+        if np.any(down):
+            ramp = np.clip(1.0 - (t - self.touchdown[down]) / self.landing.s.spin_down_time, 0.0, 1.0)
+            out.thrust[down] *= ramp[:, None]
+        self._prev_failed = self.failed.copy()
+        self._prev_loe = self.loe.copy()
+        return out
+
+    def monitor(self, att: AttitudeReference, est: StateEstimate, meas: Measurement, dt: float) -> None:
+        """Constraint margins (69), (71) of this tick; a violation held ``violation_hold`` starts the landing."""
+        s = self.s
+        raw = constraint_margins(self.failed, est, att, self.p)
+        a = 1.0 if s.margin_window <= 0 else min(1.0, dt / s.margin_window)
+        fresh = np.isnan(self.margins)
+        self.margins = np.where(fresh, raw, self.margins + a * (raw - self.margins))
+        failed = self.failed > 0
+        bad69 = failed & (self.margins[:, 0] < -s.tolerance_69)
+        bad71 = failed & np.any(self.margins[:, 1:] < -s.tolerance_71, axis=1)
+        self._violated = np.where(bad69 | bad71, self._violated + dt, 0.0)
+        if not s.auto_land:
+            return
+        start = (self._violated >= s.violation_hold) & (self.modes == ROTOR_FAILURE)
+        for v in np.flatnonzero(start):
+            which = (f"(69) margin {self.margins[v, 0]:.2f} rad/s^2" if bad69[v] else
+                     f"(71) margins {self.margins[v, 1]:.1f}, {self.margins[v, 2]:.1f} rad/s")
+            self._begin_landing(np.array([v]), meas.t, meas, f"constraint {which} for {s.violation_hold:g} s")
+
+    # ------------------------------------------------------------------ helpers
+    def _transition(self, v: int, mode: int, t: float, reason: str) -> None:
+        self.modes[v] = mode
+        self.since[v] = t
+        self.reasons[v] = reason
+        self.events.append((t, int(v), MODES[mode], reason))
+
+    def _begin_landing(self, rows: np.ndarray, t: float, meas: Measurement, reason: str) -> None:
+        rows = rows[self.modes[rows] < EMERGENCY_LANDING]
+        if rows.size == 0:
+            return
+        self.landing.begin(rows, t, meas.position[rows], self.trajectory_centre)
+        for v in rows:
+            self._transition(int(v), EMERGENCY_LANDING, t, reason)
+
+    def _check_touchdown(self, t: float, est: StateEstimate) -> None:
+        ls = self.landing.s
+        down = ((self.modes == EMERGENCY_LANDING) & (est.xi1[:, 2] < ls.floor + ls.touchdown_height)
+                & (np.abs(est.xi2[:, 2]) < ls.touchdown_speed) & (self.landing.descent_left(t) < 0.05))
+        for v in np.flatnonzero(down):
+            self.touchdown[v] = t
+            self._transition(int(v), LANDED, t, f"touchdown: z {est.xi1[v, 2]:.3f} m, z' {est.xi2[v, 2]:.2f} m/s; "
+                                                f"rotors spun down over {ls.spin_down_time:g} s")
+
+
+_SOURCE = {0: "none", 1: "Ch. 3 identification (45)", 2: "fast estimate"}

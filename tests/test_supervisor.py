@@ -1,0 +1,167 @@
+"""The supervisor's transitions on scripted diagnoses, its hand-overs, and its place in the companion config."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from qfc.config import ConfigError
+from qfc.loop import FlightStack, companion_config
+from qfc.messages import AttitudeReference, Diagnosis, FaultEstimate, Measurement, Reference, StateEstimate, Wrench
+from qfc.supervisor.landing import LandingSettings
+from qfc.supervisor.modes import MODES
+from qfc.supervisor.supervisor import Supervisor, SupervisorSettings
+from sitl.plant import load_vehicle
+
+P = load_vehicle()
+DT = 0.002
+
+
+class Script:
+    """Drives a one-vehicle supervisor with a diagnosis and a fast estimate that the test sets."""
+
+    def __init__(self, **settings):
+        self.sup = Supervisor(P, 1, DT, SupervisorSettings(**settings), LandingSettings(descent_delay=2.0))
+        self.t = 0.0
+        self.alarms = np.zeros(4, dtype=bool)
+        self.identified = np.zeros(4)
+        self.suspected = np.zeros(4, dtype=bool)
+        self.fast = np.zeros(4)
+        self.z, self.vz = 1.0, 0.0
+        self.eta3 = np.zeros(3)
+
+    def tick(self, n: int = 1) -> str:
+        for _ in range(n):
+            self.t += DT
+            meas = Measurement(self.t, np.array([[0.0, 0.0, self.z]]), np.zeros((1, 3)))
+            est = StateEstimate(np.array([[0.0, 0.0, self.z]]), np.array([[0.0, 0.0, self.vz]]), np.zeros((1, 3)),
+                                np.zeros((1, 3)), np.zeros((1, 3)), self.eta3[None, :].copy())
+            alarms = self.alarms[None].copy()
+            diag = Diagnosis(np.zeros((1, 4)), np.zeros((1, 4)), alarms.any(axis=1), alarms, np.zeros((1, 4)),
+                             np.where(self.alarms, self.identified, 0.0)[None])
+            fast = FaultEstimate(np.zeros((1, 4)), np.zeros((1, 4)), np.where(self.suspected, self.fast, 0.0)[None],
+                                 np.zeros(1), self.suspected[None].copy())
+            ref = Reference(np.array([[0.0, 0.0, 1.0]]), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1), np.zeros(1),
+                            np.zeros(1))
+            self.decision = self.sup.decide(meas, est, diag, fast, ref, DT)
+            att = AttitudeReference(np.full(1, 17.0), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)))
+            self.sup.monitor(att, est, meas, DT)
+        return self.sup.mode
+
+
+def test_partial_loss_from_the_diagnoser_is_accommodated_then_released():
+    s = Script()
+    assert s.tick(10) == "nominal"
+    s.alarms[1], s.identified[1] = True, 0.25
+    assert s.tick() == "accommodating"
+    assert "rotor 2" in s.sup.reason and "(45)" in s.sup.reason
+    s.tick(200)
+    assert np.isclose(s.sup.loe[0, 1], 0.25, atol=1e-3)
+    s.alarms[1] = False
+    s.tick(2000)
+    assert s.sup.mode == "nominal" and s.sup.loe[0, 1] == 0.0
+
+
+def test_the_first_reaction_follows_the_fast_estimate_at_the_rate_limit():
+    s = Script(loe_rate=50.0)
+    s.tick(5)
+    s.suspected[2], s.fast[2] = True, 0.4
+    s.tick()
+    assert s.sup.mode == "accommodating" and "fast estimate" in s.sup.reason
+    assert np.isclose(s.sup.loe[0, 2], 50.0 * DT)  # no step: at most loe_rate per second
+    s.tick(3)
+    assert np.isclose(s.sup.loe[0, 2], 4 * 50.0 * DT)
+    s.tick(10)
+    assert np.isclose(s.sup.loe[0, 2], 0.4)
+
+
+def test_rotor_failure_is_latched_until_the_diagnoser_clears_it():
+    s = Script(failure_loe=0.6, release_time=0.5)
+    s.tick(5)
+    s.suspected[3], s.fast[3] = True, 0.95
+    s.alarms[3], s.identified[3] = True, 0.9
+    assert s.tick() == "rotor_failure"
+    assert s.decision.failed_rotor[0] == 4 and s.decision.loe[0, 3] == 1.0
+    assert s.decision.reference.yaw_free is not None and s.decision.reference.yaw_free[0]
+    s.suspected[3] = False  # the fast estimator loses sight of a rotor commanded near zero thrust ...
+    assert s.tick(500) == "rotor_failure"  # ... the diagnoser's alarm holds it
+    s.alarms[3] = False
+    s.tick(int(0.5 / DT) - 5)
+    assert s.sup.mode == "rotor_failure"
+    s.tick(10)
+    assert s.sup.mode in ("nominal", "accommodating") and s.sup.failed[0] == 0
+    assert "rotor 4 back" in " ".join(e[3] for e in s.sup.events)
+
+
+def test_land_command_then_touchdown():
+    s = Script()
+    s.tick(5)
+    assert s.sup.request_land("test") is None
+    assert s.tick() == "emergency_landing"
+    assert "landing commanded (test)" in s.sup.reason
+    s.tick(int(2.0 / DT))
+    assert s.sup.mode == "emergency_landing"  # the descent is not done yet
+    s.z, s.vz = 0.02, -0.05
+    s.tick(int(6.0 / DT))
+    assert s.sup.mode == "landed" and "touchdown" in s.sup.reason
+    assert s.sup.request_land("again") is not None  # nothing left to land
+
+
+def test_a_violated_constraint_held_starts_the_landing():
+    s = Script(failure_loe=0.6, violation_hold=0.3, tolerance_69=0.5)
+    s.suspected[0], s.fast[0], s.alarms[0], s.identified[0] = True, 1.0, True, 1.0
+    assert s.tick() == "rotor_failure"
+    # Rotor 1 failed: (69a) asks eta_hat_theta >= (a/Jy) theta' - ... + theta*''; an identified d_theta of -2 fails.
+    s.eta3[1] = -2.0
+    s.tick(int(0.25 / DT))
+    assert s.sup.mode == "rotor_failure"
+    s.tick(int(0.4 / DT))
+    assert s.sup.mode == "emergency_landing" and "(69)" in s.sup.reason
+
+
+def test_no_fault_is_acted_on_near_the_floor():
+    s = Script()
+    s.z = 0.05
+    s.suspected[0], s.fast[0], s.alarms[0], s.identified[0] = True, 1.0, True, 1.0
+    assert s.tick(50) == "nominal"
+
+
+def test_handover_to_three_rotors_is_cross_faded():
+    from qfc.allocation import InverseMixer
+
+    s = Script(blend_time=0.04)
+    mixer = InverseMixer(P)
+    wrench = Wrench(np.array([17.5]), np.array([[0.0, -0.05, 0.0]]))
+    s.tick()
+    prev = s.sup.allocate(mixer, wrench, s.t).thrust.copy()
+    s.suspected[0], s.fast[0], s.alarms[0], s.identified[0] = True, 1.0, True, 1.0
+    steps = []
+    for _ in range(40):
+        s.tick()
+        now = s.sup.allocate(mixer, wrench, s.t).thrust.copy()
+        steps.append(np.abs(now - prev).max())
+        prev = now
+    # The full change (about 4 N on rotors 1 and 3/4) spread over blend_time / dt = 20 ticks.
+    assert max(steps) < 0.4
+    assert np.isclose(prev[0, 0], 1.0)  # rotor 1 at the failed-rotor thrust after the fade
+
+
+def test_modes_have_heartbeat_numbers():
+    from qfc.supervisor.modes import MODE_NUMBERS
+
+    assert set(MODES) <= set(MODE_NUMBERS) and len(set(MODE_NUMBERS.values())) == len(MODE_NUMBERS)
+
+
+def test_a_supervisor_without_a_diagnoser_is_refused():
+    cfg, src = companion_config("baseline", {"supervisor": {"type": "fault_tolerant"}})
+    with pytest.raises(ConfigError, match=r"\[supervisor\].*diagnoser"):
+        FlightStack(cfg, src, P)
+
+
+def test_the_default_companion_is_fault_tolerant_and_the_baseline_is_not():
+    cfg, src = companion_config("default")
+    stack = FlightStack(cfg, src, P)
+    assert stack.supervisor is not None and stack.diagnoser is not None and stack.fault_estimator is not None
+    cfg, src = companion_config("baseline")
+    stack = FlightStack(cfg, src, P)
+    assert stack.supervisor is None and stack.diagnoser is None and stack.fault_estimator is None

@@ -126,24 +126,26 @@ def test_no_fault_is_acted_on_near_the_floor():
     assert s.tick(50) == "nominal"
 
 
-def test_handover_to_three_rotors_is_cross_faded():
+def test_handover_to_three_rotors_is_slew_limited():
     from qfc.allocation import InverseMixer
 
-    s = Script(blend_time=0.04)
+    s = Script(handover_rate=300.0, handover_time=0.1)
     mixer = InverseMixer(P)
     wrench = Wrench(np.array([17.5]), np.array([[0.0, -0.05, 0.0]]))
     s.tick()
     prev = s.sup.allocate(mixer, wrench, s.t).thrust.copy()
     s.suspected[0], s.fast[0], s.alarms[0], s.identified[0] = True, 1.0, True, 1.0
     steps = []
-    for _ in range(40):
+    for _ in range(60):
         s.tick()
         now = s.sup.allocate(mixer, wrench, s.t).thrust.copy()
         steps.append(np.abs(now - prev).max())
         prev = now
-    # The full change (about 4 N on rotors 1 and 3/4) spread over blend_time / dt = 20 ticks.
-    assert max(steps) < 0.4
-    assert np.isclose(prev[0, 0], 1.0)  # rotor 1 at the failed-rotor thrust after the fade
+    assert s.sup.mode == "rotor_failure"
+    assert max(steps) <= 300.0 * DT + 1e-9  # 0.6 N a tick at most, while the commands move by ~3-4 N
+    target = mixer.step(wrench, 1.0 - s.sup.loe, s.sup.failed).thrust
+    assert np.allclose(prev, target)  # there within the hand-over time
+    assert np.isclose(prev[0, 0], 1.0)  # rotor 1 at the failed-rotor thrust
 
 
 def test_modes_have_heartbeat_numbers():

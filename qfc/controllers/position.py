@@ -221,13 +221,22 @@ class PositionPID:
         self.integral = np.minimum(np.maximum(self.integral + dt * e, -lim), lim)
         nu_bar = -(self.ki * self.integral + self.kp * e + self.kd * eps)
         nu = nu_bar + p.Lambda_xi * est.xi2 + ref.acceleration - est.xi3
-        return attitude_reference(nu, ref, self.p, self.max_tilt, self.reference, dt)
+        return attitude_reference(nu, ref, self.p, self.max_tilt, self.reference, dt, meas.eta1)
 
 
 def attitude_reference(nu: np.ndarray, ref: Reference, params: QBall2Params, max_tilt: float,
-                       derivatives: ReferenceAngleDerivatives, dt: float) -> AttitudeReference:
-    """(10) and the reference angles' derivatives: the position controllers' common output."""
+                       derivatives: ReferenceAngleDerivatives, dt: float,
+                       eta1: np.ndarray | None = None) -> AttitudeReference:
+    """(10) and the reference angles' derivatives: the position controllers' common output. Where the yaw is
+    free (a rotor has failed) and the measured angles ``eta1`` are given, u_z = m (nu_z + g) / (c_phi c_theta)
+    with the measured roll and pitch instead of (67a): a spinning vehicle's attitude lags its rotating references,
+    and (67a) then lifts it by the vertical part of the tilt it did not reach (measured: a runaway climb to 35 m
+    in Case 1 after a failure at 20 s)."""
     thrust, tilt = thrust_and_reference_angles(nu, ref.yaw, params, max_tilt)
+    if eta1 is not None and ref.yaw_free is not None and np.any(ref.yaw_free):
+        rows = np.flatnonzero(ref.yaw_free)
+        cc = np.maximum(np.cos(eta1[rows, 0]) * np.cos(eta1[rows, 1]), np.cos(max_tilt))
+        thrust[rows] = params.mass * np.maximum(nu[rows, 2] + params.g, 0.1 * params.g) / cc
     nominal = None
     if derivatives.mode == "nominal":
         nu_d = ref.acceleration + params.Lambda_xi * ref.velocity

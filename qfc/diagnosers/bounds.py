@@ -4,9 +4,10 @@ A bounds file (configs/diagnoser/NAME.toml) holds the observed extremes of the t
 fault-free flights, the margin, the bounds (41) = (1 + margin) * observed extremes (each widened away from
 zero, with zero always inside [lower, upper]) and D_n = max(|lower_n|, |upper_n|). It also records the
 observer and test-function settings it was measured with (bounds are only valid for those settings: the
-diagnoser refuses others) and the companion it flew with ([companion], every key but the diagnoser's and the
-loop's, flattened): the residuals' disturbance part depends on the closed loop, so a companion that differs
-draws a warning naming the keys (a user may fly other gains on purpose, e.g. to test the bounds).
+diagnoser refuses others) and the companion it flew with ([companion], every key but the diagnoser's, the
+supervisor's and the loop's, flattened): the residuals' disturbance part depends on the closed loop, so a
+companion that differs draws a warning naming the keys (a user may fly other gains on purpose, e.g. to test
+the bounds).
 """
 
 from __future__ import annotations
@@ -25,8 +26,9 @@ from qfc.diagnosers.reduced_ftsmo import CHANNELS
 
 # Settings that change the residuals or the test function: a bounds file is valid only for the same values.
 SETTINGS = ("delta", "recursive_coefficients", "discretization", "window", "start_time")
-# Companion tables that do not change the residuals (the diagnoser's own settings are checked by SETTINGS).
-COMPANION_IGNORED = ("diagnoser", "loop")
+# Companion tables that do not change the residuals of fault-free flight (the diagnoser's own settings are
+# checked by SETTINGS; the supervisor acts on faults only).
+COMPANION_IGNORED = ("diagnoser", "loop", "supervisor")
 
 
 def flatten(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -46,7 +48,8 @@ def flatten(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 def companion_differences(recorded: dict[str, Any], config: dict[str, Any]) -> list[str]:
     """Keys where ``config`` (a companion config) differs from the flattened one a calibration recorded."""
     mine = flatten(config)
-    return sorted(k for k in set(recorded) | set(mine) if recorded.get(k, "<absent>") != mine.get(k, "<absent>"))
+    theirs = {k: v for k, v in recorded.items() if k.split(".", 1)[0] not in COMPANION_IGNORED}
+    return sorted(k for k in set(theirs) | set(mine) if theirs.get(k, "<absent>") != mine.get(k, "<absent>"))
 
 
 def observed_extremes(runs: Iterable[tuple[np.ndarray, np.ndarray]],

@@ -7,11 +7,12 @@ the landing starts at the failure. For rotors 2, 3, 4 the fault moves to that ro
 disturbances are mirrored onto it (``sinusoid_mirror``, sitl/disturbances.py), so that the same constraint
 holds for it. The ``_realistic`` twins fly the realistic profile.
 
-Per flight: the outcome (tracked to the end / landed / lost: tipped past 60 deg or on the floor without a
-landing), failure -> FTC engaged (the supervisor's rotor_failure transition), position RMS after the failure
-against the reference flown (the landing spiral included), peak and steady |psi'| (mean over the last 10 s of
-flight before any landing), commanded thrust minimum and maximum per rotor after the failure, the smallest
-(69) and (71) margins, touchdown vertical speed and roll/pitch, and every supervisor transition.
+Per flight: the outcome (tracked to the end / landed / landing (not down by the end) / lost: tipped past
+60 deg, on the floor without a landing, or onto the floor faster than 1 m/s or tilted past 45 deg), failure ->
+FTC engaged (the supervisor's rotor_failure transition), position RMS after the failure against the reference
+flown (the landing spiral included), peak and steady |psi'| (mean over the last 10 s of flight before any
+landing), commanded thrust minimum and maximum per rotor after the failure, the smallest (69) and (71) margins,
+touchdown vertical speed and roll/pitch, and every supervisor transition.
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ from qfc.supervisor.modes import ROTOR_FAILURE
 
 CASES = {1: "ftc_case1", 2: "ftc_case2", 3: "ftc_case3"}
 FAILURE_TIME = 50.0
+CRASH_SPEED = 1.0  # m/s: touching the floor faster than this is a crash, not a landing
+CRASH_TILT = 45.0  # deg
 
 
 @dataclass
@@ -73,7 +76,6 @@ def score(rec: FlightRecord, case: str, rotor: int, t_f: float = FAILURE_TIME) -
     bad = after & ((tilt > 60.0) | (on_floor & (t_land is None or t < t_land)))
     lost_at = float(t[np.flatnonzero(bad)[0]]) if np.any(bad) else None
     landed = any(e[2] == "landed" for e in rec.events)
-    outcome = "lost" if lost_at is not None else ("landed" if landed else "tracked")
     engaged = next((e[0] - t_f for e in rec.events if e[2] == "rotor_failure" and e[0] >= t_f), None)
     track = after & (t < (t_land if t_land is not None else np.inf))
     if lost_at is not None:
@@ -95,6 +97,14 @@ def score(rec: FlightRecord, case: str, rotor: int, t_f: float = FAILURE_TIME) -
             i = max(int(contact[0]) - 1, 0)
             touchdown_speed = float(tr["vz"][i])
             touchdown_tilt = float(tilt[i])
+            if lost_at is None and (touchdown_speed < -CRASH_SPEED or touchdown_tilt > CRASH_TILT):
+                lost_at = float(t[contact[0]])  # a landing that hits the floor is a crash
+    if lost_at is not None:
+        outcome = "lost"
+    elif t_land is not None:
+        outcome = "landed" if landed else "landing"
+    else:
+        outcome = "tracked"
     return Outcome(rec, case, rotor, outcome, engaged, rms, float(yaw_after.max()) if yaw_after.size else 0.0,
                    float(yaw[steady].mean()) if np.any(steady) else float("nan"),
                    thrust.min(axis=0) if thrust.size else np.full(4, np.nan),

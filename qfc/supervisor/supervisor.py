@@ -24,8 +24,11 @@ Every tick, per vehicle, between the diagnoser and the controllers (:meth:`Super
    Touchdown (the estimated height within ``touchdown_height`` of the floor, descending slower than
    ``touchdown_speed``, the descent reference nearly done) ends in mode landed, the thrusts ramped to zero.
 
-Hand-overs between allocations (four rotors <-> three) are cross-faded linearly over ``blend_time``;
-the accommodated gamma moves continuously (above); the spin-down after touchdown is a linear ramp.
+Hand-overs between allocations (four rotors <-> three) are slew-limited: for ``handover_time`` after the
+switch every thrust command moves at most ``handover_rate`` N/s (300 N/s: 0.6 N a tick, twice what a 15 rad/s
+rotor does after a full step; a cross-fade with the four-rotor allocation, tried first, kept commanding the
+failed rotor's partner for 40 ms and doubled the pitch kick). The accommodated gamma moves continuously
+(above); the spin-down after touchdown is a linear ramp.
 Every transition has a reason (rotor, source, numbers) in ``reasons`` and in ``events``.
 """
 
@@ -67,7 +70,8 @@ class SupervisorSettings:
     loe_time_constant: float = 0.1  # s, first-order lag of the accommodated gamma once it is accommodated
     loe_rate: float = 50.0  # 1/s, its largest rate of change
     release_time: float = 1.0  # s the Ch. 3 alarm must stay down before a given-up rotor is taken back
-    blend_time: float = 0.04  # s, cross-fade between the four- and three-rotor allocations
+    handover_time: float = 0.1  # s after a rotor is given up or taken back during which ...
+    handover_rate: float = 300.0  # N/s ... every thrust command moves at most this fast
     auto_land: bool = True  # land when a constraint (69), (71) stays violated
     land_on_failure: bool = False  # land as soon as a rotor fails (Case 3)
     margin_window: float = 0.2  # s, time constant of the margins' average
@@ -87,7 +91,8 @@ class SupervisorSettings:
             s.number("loe_time_constant", d.loe_time_constant, lo=0.0),
             s.number("loe_rate", d.loe_rate, lo=0.0, lo_open=True),
             s.number("release_time", d.release_time, lo=0.0),
-            s.number("blend_time", d.blend_time, lo=0.0),
+            s.number("handover_time", d.handover_time, lo=0.0),
+            s.number("handover_rate", d.handover_rate, lo=0.0, lo_open=True),
             s.boolean("auto_land", d.auto_land),
             s.boolean("land_on_failure", d.land_on_failure),
             s.number("margin_window", d.margin_window, lo=0.0),
@@ -114,19 +119,16 @@ class Supervisor:
         self.events: list[tuple[float, int, str, str]] = []  # (t, vehicle, mode, reason) of every transition
         self.loe = np.zeros((n_vehicles, 4))  # accommodated gamma
         self._attack = np.zeros((n_vehicles, 4), dtype=bool)  # rising to a new target at the rate limit
-        self._target = np.zeros((n_vehicles, 4))  # the gamma it is heading for
         self.failed = np.zeros(n_vehicles, dtype=int)
         self._quiet = np.zeros(n_vehicles)  # s the failed rotor's alarm has been down
         self._confirmed = np.zeros(n_vehicles, dtype=bool)  # the Ch. 3 diagnoser has raised the failed rotor's alarm
         self.margins = np.full((n_vehicles, 3), np.nan)  # averaged (69), (71) margins
         self._violated = np.zeros(n_vehicles)  # s a constraint has been violated
         self.touchdown = np.full(n_vehicles, np.nan)  # t of touchdown
-        # Hand-over cross-fade: the allocation settings being faded out, and since when.
-        self._from_loe = np.zeros((n_vehicles, 4))
-        self._from_failed = np.zeros(n_vehicles, dtype=int)
-        self._blend_start = np.full(n_vehicles, -np.inf)
+        # Hand-over slew limit: since when, and the thrusts of the last tick.
+        self._handover_start = np.full(n_vehicles, -np.inf)
         self._prev_failed = np.zeros(n_vehicles, dtype=int)
-        self._prev_loe = np.zeros((n_vehicles, 4))
+        self._last_thrust = np.full((n_vehicles, 4), np.nan)
         self._shift_loe = np.zeros((n_vehicles, 4))  # gamma the observer's model had at the last transfer
         self._shift_suspected = np.zeros((n_vehicles, 4), dtype=bool)
         self._shift_failed = np.zeros(n_vehicles, dtype=int)
@@ -213,7 +215,6 @@ class Supervisor:
         if s.loe_time_constant > 0:
             step = np.where(self._attack, step, step * min(1.0, dt / s.loe_time_constant))
         step = np.clip(step, -s.loe_rate * dt, s.loe_rate * dt)
-        self._target = target
         self.loe = np.where(self.failed[:, None] > 0, target, self.loe + step)
         self.loe[self.loe < 1e-4] = 0.0
         # 3. Landing requests, touchdown.
@@ -253,20 +254,23 @@ class Supervisor:
         so what it had identified of a loss as a disturbance must leave its estimate when the loss enters the
         model: a rise of gamma by dgamma raises (xi3_hat, eta3_hat) by the wrench of dgamma T
         (g_xi sum(dgamma T)/m, J M(dgamma T)), and the sum of model and estimate stays continuous. Its sliding
-        modes identify a step no faster than K3 (1.1 delta-bar), so when the fast estimator raises or drops a
-        suspicion, or a rotor is given up or taken back, the estimate holds some part of the loss, or of what
-        the accommodation did meanwhile, not the loss: there,
-        the z, phi, theta, psi channels are set to the fast estimator's baseline, the disturbance it saw before
-        the onset (under the fault hypothesis, the disturbance that is left), less the part of the loss that the
-        rate-limited gamma does not model yet (the transfers of the next ticks move it in).
+        modes identify a step no faster than K3 (1.1 delta-bar): where the fast estimator raises or drops a
+        suspicion, the estimate holds only part of the loss, and its z, phi, theta, psi channels are set to what
+        the fast estimator leaves unexplained with the accommodated loss in the model (delta + zeta M (gamma T),
+        no rate limit); where a rotor is given up or taken back, the thrusts have just jumped (the accommodation
+        had boosted the failed rotor's command), which that filtered delta has not seen yet: there, the fast
+        estimator's pre-onset baseline, the disturbance under the fault hypothesis. (Measured: with delta +
+        zeta M (gamma T) at a rotor failure the pitch estimate jumped to 37 rad/s^2 and the vehicle pitched past
+        80 deg; with the baseline at a partial loss, whose rate-limited gamma still moves after the edge, the
+        peak error of a 50 % loss grew from 0.17-0.35 m to 1.5-2.1 m.)
         ``thrust``: the healthy-rotor expectation.
         """
         d_gamma = self.loe - self._shift_loe
         self._shift_loe = self.loe.copy()
-        edges = np.zeros(self.n, dtype=bool)
+        edges = switched = np.zeros(self.n, dtype=bool)
         if fast is not None:
-            edges = np.any(fast.suspected != self._shift_suspected, axis=1) | (self.failed != self._shift_failed)
-            edges &= self.modes < EMERGENCY_LANDING
+            switched = (self.failed != self._shift_failed) & (self.modes < EMERGENCY_LANDING)
+            edges = np.any(fast.suspected != self._shift_suspected, axis=1) & (self.modes < EMERGENCY_LANDING)
             self._shift_suspected = fast.suspected.copy()
         self._shift_failed = self.failed.copy()
         if not np.any(d_gamma) and not np.any(edges):
@@ -275,13 +279,19 @@ class Supervisor:
         shift = np.zeros((self.n, 6))
         shift[:, 0:3] = g_xi(meas.eta1) * (wrench[:, 0] / self.p.mass)[:, None]
         shift[:, 3:6] = self.p.J_inv * wrench[:, 1:4]
-        rows = np.flatnonzero(edges)
-        if rows.size:
-            baseline = fast.unexplained[rows] - fast.change[rows]  # the disturbance before the onset
-            unmodelled = (self._target[rows] - self.loe[rows]) * thrust[rows]  # the rest of the loss, still to come
-            residual = baseline - zeta_diagonal(self.p, meas.eta1[rows]) * (unmodelled @ self._MT)
-            shift[rows, 2] = residual[:, 0] - est.xi3[rows, 2]
-            shift[rows, 3:6] = residual[:, 1:] - est.eta3[rows]
+        # A suspicion raised or dropped: what the fast estimator leaves unexplained with the accommodated loss
+        # in the model. A rotor given up or taken back: the thrusts have just jumped (accommodation, hand-over),
+        # which the filtered unexplained acceleration has not seen yet; the pre-onset baseline instead.
+        for rows, residual in ((np.flatnonzero(edges & ~switched), None), (np.flatnonzero(switched), "baseline")):
+            if rows.size == 0:
+                continue
+            if residual is None:
+                zeta = zeta_diagonal(self.p, meas.eta1[rows])
+                value = fast.unexplained[rows] + zeta * ((self.loe[rows] * thrust[rows]) @ self._MT)
+            else:
+                value = fast.unexplained[rows] - fast.change[rows]
+            shift[rows, 2] = value[:, 0] - est.xi3[rows, 2]
+            shift[rows, 3:6] = value[:, 1:] - est.eta3[rows]
         return shift
 
     def constrain(self, torque: np.ndarray) -> np.ndarray:
@@ -289,26 +299,21 @@ class Supervisor:
         return algorithm3(torque, self.failed) if np.any(self.failed) else torque
 
     def allocate(self, allocation, wrench: Wrench, t: float) -> RotorThrusts:
-        """The allocation for this tick's decision, cross-faded at hand-overs and spun down after touchdown."""
+        """The allocation for this tick's decision, slew-limited at hand-overs and spun down after touchdown."""
         changed = self.failed != self._prev_failed
-        if np.any(changed):
-            self._from_loe[changed] = self._prev_loe[changed]
-            self._from_failed[changed] = self._prev_failed[changed]
-            self._blend_start[changed] = t
+        self._handover_start[changed] = t
         out = allocation.step(wrench, 1.0 - self.loe, self.failed)
-        weight = np.clip((t - self._blend_start) / max(self.s.blend_time, 1e-9), 0.0, 1.0)
-        fading = np.flatnonzero(weight < 1.0)
-        if fading.size:
-            old = allocation.step(Wrench(wrench.thrust[fading], wrench.torque[fading]),
-                                  1.0 - self._from_loe[fading], self._from_failed[fading])
-            w = weight[fading, None]
-            out.thrust[fading] = (1.0 - w) * old.thrust + w * out.thrust[fading]
+        moving = np.flatnonzero((t - self._handover_start < self.s.handover_time) & ~np.isnan(self._last_thrust[:, 0]))
+        if moving.size:
+            limit = self.s.handover_rate * self.dt
+            prev = self._last_thrust[moving]
+            out.thrust[moving] = prev + np.clip(out.thrust[moving] - prev, -limit, limit)
         down = ~np.isnan(self.touchdown)
         if np.any(down):
             ramp = np.clip(1.0 - (t - self.touchdown[down]) / self.landing.s.spin_down_time, 0.0, 1.0)
             out.thrust[down] *= ramp[:, None]
         self._prev_failed = self.failed.copy()
-        self._prev_loe = self.loe.copy()
+        self._last_thrust = out.thrust.copy()
         return out
 
     def monitor(self, att: AttitudeReference, est: StateEstimate, meas: Measurement, dt: float) -> None:

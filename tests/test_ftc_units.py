@@ -138,13 +138,15 @@ def _estimator_run(gamma_step: float, rotor: int, seed: int, n_steps: int = 1500
     T = np.full((1, 4), P.hover_thrust)
     q = np.zeros(4)
     v = np.zeros(4)
-    zeta = np.array([1 / P.mass, *P.J_inv])
+    inertia = P.J_inv
     raised = None
     out = None
+    history = []
     for k in range(n_steps):
         gamma = np.zeros(4)
         if k >= onset:
             gamma[rotor - 1] = gamma_step
+        zeta = np.array([np.cos(q[1]) * np.cos(q[2]) / P.mass, *inertia])  # the model the estimator assumes
         accel = zeta * (M @ ((1 - gamma) * T[0]))
         accel[0] -= P.g
         v = v + dt * accel
@@ -152,21 +154,24 @@ def _estimator_run(gamma_step: float, rotor: int, seed: int, n_steps: int = 1500
         noise = rng.normal(0.0, [3e-4, 1.75e-3, 1.75e-3, 1.75e-3])
         meas = Measurement(k * dt, np.array([[0.0, 0.0, 1.0 + q[0] + noise[0]]]), (q[1:] + noise[1:])[None, :])
         out = est.step(meas, T, dt)
+        history.append(out.loe[0].copy())
         if raised is None and out.suspected.any():
             raised = k
-    return raised, out
+    return raised, out, np.array(history)
 
 
 @pytest.mark.parametrize("rotor", [1, 2, 3, 4])
 def test_fast_estimator_isolates_a_large_loss_within_100_ms(rotor):
-    raised, out = _estimator_run(0.5, rotor, seed=rotor)
+    # Open loop: 0.3 s after the onset the vehicle has rolled or pitched ~0.6 rad, and stays in the model.
+    raised, out, history = _estimator_run(0.5, rotor, seed=rotor, n_steps=1150)
     assert raised is not None and raised >= 1000, "no suspicion, or one before the onset"
     assert (raised - 1000) * 0.002 <= 0.1
     assert np.flatnonzero(out.suspected[0]).tolist() == [rotor - 1]
-    assert abs(out.loe[0, rotor - 1] - 0.5) < 0.1
+    settled = history[-50:, rotor - 1]  # the last 0.1 s
+    assert abs(settled.mean() - 0.5) < 0.1 and settled.std() < 0.15
 
 
 def test_fast_estimator_stays_quiet_without_a_fault():
     for seed in range(3):
-        raised, _ = _estimator_run(0.0, 1, seed=100 + seed, n_steps=5000, onset=10**9)
+        raised, _, _ = _estimator_run(0.0, 1, seed=100 + seed, n_steps=5000, onset=10**9)
         assert raised is None

@@ -77,9 +77,9 @@ def kalman_gains(dt: float, measurement_sigma: np.ndarray, jerk_sigma: np.ndarra
 @register("fault_estimator", "abrupt_change")
 class AbruptChangeEstimator:
     def __init__(self, params: QBall2Params, n_vehicles: int, dt: float, *,
-                 measurement_sigma=(3e-4, 1.75e-3, 1.75e-3, 1.75e-3), jerk_sigma=(3.0, 30.0, 30.0, 3.0),
+                 measurement_sigma=(3e-4, 1.75e-3, 1.75e-3, 1.75e-3), jerk_sigma=(3.0, 45.0, 45.0, 3.0),
                  disturbance_sigma=(0.05, 0.3, 0.3, 0.05), baseline_delay: float = 0.1,
-                 baseline_window: float = 0.2, threshold: float = 25.0,
+                 baseline_window: float = 0.2, threshold: float = 30.0,
                  pair_margin: float = 30.0, persistence: int = 4, release: int = 50, min_loe: float = 0.08,
                  min_thrust: float = 0.3, start_time: float = 5.0, min_height: float = 0.1):
         self.p = params
@@ -114,11 +114,11 @@ class AbruptChangeEstimator:
         return cls(
             params, n, dt,
             measurement_sigma=s.vector("measurement_sigma", 4, (3e-4, 1.75e-3, 1.75e-3, 1.75e-3), lo=1e-9),
-            jerk_sigma=s.vector("jerk_sigma", 4, (3.0, 30.0, 30.0, 3.0), lo=1e-6),
+            jerk_sigma=s.vector("jerk_sigma", 4, (3.0, 45.0, 45.0, 3.0), lo=1e-6),
             disturbance_sigma=s.vector("disturbance_sigma", 4, (0.05, 0.3, 0.3, 0.05), lo=0.0),
             baseline_delay=s.number("baseline_delay", 0.1, lo=0.0),
             baseline_window=s.number("baseline_window", 0.2, lo=0.0, lo_open=True),
-            threshold=s.number("threshold", 25.0, lo=0.0, lo_open=True),
+            threshold=s.number("threshold", 30.0, lo=0.0, lo_open=True),
             pair_margin=s.number("pair_margin", 30.0, lo=0.0),
             persistence=s.integer("persistence", 4, lo=1),
             release=s.integer("release", 50, lo=1),

@@ -45,18 +45,27 @@ def table8(seeds: list[int], jobs: int, companions: tuple[str, ...] = TABLE8_COM
 
 
 def format_table8(results: dict[str, list[FlightRecord]]) -> str:
-    base = {a: mean_index(results["baseline"], a) for a in AXES}
+    """Mean RMS index per companion over all seeds, and the ratios to the baseline over the seeds where no
+    companion lost the vehicle (a lost flight's RMS says only that it was lost)."""
     seeds = [r.spec.seed for r in results["baseline"]]
+    kept = [i for i in range(len(seeds)) if not any(lost(recs[i], 5.0) for recs in results.values())]
+    paired = {c: [recs[i] for i in kept] for c, recs in results.items()}
+    base = {a: mean_index(paired["baseline"], a) for a in AXES} if kept else None
     lines = [f"Table 8: fac_table8, {len(seeds)} seeds ({seeds[0]}..{seeds[-1]}), mean RMS index (21) from 5 s "
-             "(m; psi rad), averaged over seeds (20)",
+             f"(m; psi rad), averaged over seeds (20); ratios over the {len(kept)} seeds no companion lost "
+             f"({', '.join(str(seeds[i]) for i in kept) or 'none'})",
              f"{'companion':<12}" + "".join(f"{a:>10}" for a in AXES) + "".join(f"{a + '/base':>10}" for a in AXES)
              + f"{'lost':>6}"]
     for c, recs in results.items():
         vals = [mean_index(recs, a) for a in AXES]
-        ratios = [v / base[a] for v, a in zip(vals, AXES, strict=True)]
+        ratios = [mean_index(paired[c], a) / base[a] for a in AXES] if base else [float("nan")] * len(AXES)
         n_lost = sum(lost(r, 5.0) for r in recs)
         lines.append(f"{c:<12}" + "".join(f"{v:>10.4f}" for v in vals) + "".join(f"{q:>10.2f}" for q in ratios)
                      + f"{n_lost:>6}")
+    lines.append("per seed (mean RMS index of ||e_xi||, m; * lost):")
+    for c, recs in results.items():
+        lines.append(f"  {c:<10}" + "".join(f"{mean_index([r], 'xi'):>9.4f}{'*' if lost(r, 5.0) else ' '}"
+                                            for r in recs))
     lines.append(f"{'thesis FAC':<12}" + "".join(f"{v:>10.4f}" for v in THESIS_TABLE8["FAC"])
                  + "".join(f"{q:>10.2f}" for q in THESIS_RATIOS) + "   (hardware)")
     lines.append(f"{'thesis CTC':<12}" + "".join(f"{v:>10.4f}" for v in THESIS_TABLE8["CTC"]))

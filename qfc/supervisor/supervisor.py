@@ -8,8 +8,9 @@ Every tick, per vehicle, between the diagnoser and the controllers (:meth:`Super
      some 50-80 ms after an onset that would tip the vehicle before the Ch. 3 diagnoser answers;
    - otherwise the Ch. 3 diagnoser's identification (45), where its alarm A_i is up (small faults the fast
      estimator does not see; and ``loe_source = "identification"``, the thesis's FAC, uses only this).
-   A newly accommodated rotor's gamma moves to its target at ``loe_rate`` per second; after that it follows
-   the target through a first-order lag (``loe_time_constant``), still rate-limited.
+   A newly accommodated rotor's gamma follows every rise of its target at ``loe_rate`` per second for
+   ``attack_time`` (the fast estimate converges from below); otherwise it follows the target through a
+   first-order lag (``loe_time_constant``), still rate-limited.
 2. Rotor failure. A rotor whose target reaches ``failure_loe`` is given up (mode rotor_failure): Algorithm 3
    on (11b)'s moments (qfc.controllers.rotor_failure.algorithm3), the three-rotor allocation (qfc.allocation),
    (66)-(67) with the measured psi (the reference's ``yaw_free``), and the observer fed with the thrusts the
@@ -69,6 +70,7 @@ class SupervisorSettings:
     failure_loe: float = 0.8  # gamma at which a rotor is given up
     loe_time_constant: float = 0.1  # s, first-order lag of the accommodated gamma once it is accommodated
     loe_rate: float = 50.0  # 1/s, its largest rate of change
+    attack_time: float = 0.15  # s after the onset during which gamma follows every rise of its target at once
     release_time: float = 1.0  # s the Ch. 3 alarm must stay down before a given-up rotor is taken back
     handover_time: float = 0.1  # s after a rotor is given up or taken back during which ...
     handover_rate: float = 300.0  # N/s ... every thrust command moves at most this fast
@@ -90,6 +92,7 @@ class SupervisorSettings:
             s.number("failure_loe", d.failure_loe, lo=0.1, hi=1.0),
             s.number("loe_time_constant", d.loe_time_constant, lo=0.0),
             s.number("loe_rate", d.loe_rate, lo=0.0, lo_open=True),
+            s.number("attack_time", d.attack_time, lo=0.0),
             s.number("release_time", d.release_time, lo=0.0),
             s.number("handover_time", d.handover_time, lo=0.0),
             s.number("handover_rate", d.handover_rate, lo=0.0, lo_open=True),
@@ -118,7 +121,7 @@ class Supervisor:
         self.reasons = ["no fault acted on"] * n_vehicles
         self.events: list[tuple[float, int, str, str]] = []  # (t, vehicle, mode, reason) of every transition
         self.loe = np.zeros((n_vehicles, 4))  # accommodated gamma
-        self._attack = np.zeros((n_vehicles, 4), dtype=bool)  # rising to a new target at the rate limit
+        self._attack_since = np.full((n_vehicles, 4), np.inf)  # when each rotor's accommodation began
         self.failed = np.zeros(n_vehicles, dtype=int)
         self._quiet = np.zeros(n_vehicles)  # s the failed rotor's alarm has been down
         self._confirmed = np.zeros(n_vehicles, dtype=bool)  # the Ch. 3 diagnoser has raised the failed rotor's alarm
@@ -205,15 +208,18 @@ class Supervisor:
         given_up = np.flatnonzero(self.failed > 0)
         target[given_up] = 0.0  # with three rotors left, partial losses of the others are not compensated
         target[given_up, self.failed[given_up] - 1] = 1.0
-        # A rotor newly accommodated moves to its target at the rate limit (the first reaction); after that the
-        # accommodated gamma follows a first-order lag (the estimates are noisy, and every move of gamma moves
-        # the observer's disturbance estimate with it), also rate-limited. A given-up rotor jumps to 1: the
-        # cross-fade of the allocations smooths that hand-over.
+        # The accommodated gamma follows its target through a first-order lag (the estimates are noisy, and every
+        # move of gamma moves the observer's disturbance estimate with it), rate-limited; a given-up rotor jumps
+        # to 1 (the hand-over's slew limit smooths the thrusts).
         step = target - self.loe
-        self._attack = (self._attack | ((self.loe == 0) & (target > 0))) & (target > 0)
-        self._attack &= self.loe < target  # reached: from now on the lag
+        fresh = (self.loe == 0) & (target > 0)
+        self._attack_since = np.where(fresh, t, np.where(target > 0, self._attack_since, np.inf))
+        # The first estimates after an onset come from a filter that is still converging and lie low: for
+        # attack_time the accommodated gamma follows every rise at once (rate-limited); falls, and everything
+        # after, through the lag.
+        attack = (t - self._attack_since < s.attack_time) & (step > 0)
         if s.loe_time_constant > 0:
-            step = np.where(self._attack, step, step * min(1.0, dt / s.loe_time_constant))
+            step = np.where(attack, step, step * min(1.0, dt / s.loe_time_constant))
         step = np.clip(step, -s.loe_rate * dt, s.loe_rate * dt)
         self.loe = np.where(self.failed[:, None] > 0, target, self.loe + step)
         self.loe[self.loe < 1e-4] = 0.0

@@ -167,3 +167,25 @@ def test_the_default_companion_is_fault_tolerant_and_the_baseline_is_not():
     cfg, src = companion_config("baseline")
     stack = FlightStack(cfg, src, P)
     assert stack.supervisor is None and stack.diagnoser is None and stack.fault_estimator is None
+
+
+def test_monitor_shows_the_supervisor():
+    import time
+
+    from rich.console import Console
+
+    from qfc.monitor import MonitorState, render
+
+    state = MonitorState("v")
+    now = time.time()
+    state.on_alive("alive", True, now)
+    state.on_sample("mode", {"mode": "rotor_failure", "armed": True, "since": 50.05,
+                             "reason": "rotor 3 given up: LOE 0.82 (fast estimate)"}, now)
+    state.on_sample("supervisor", {"mode": "rotor_failure", "failed_rotor": 3, "loe": [0.0, 0.0, 1.0, 0.0],
+                                   "margins": [1.25, 19.8, 20.1], "fast_loe": [0.0, 0.0, 0.93, 0.0],
+                                   "fast_suspected": [False, False, True, False], "fast_statistic": 410.0}, now)
+    console = Console(width=160, record=True)
+    console.print(render(state))
+    text = console.export_text()
+    for words in ("rotor_failure", "rotor 3 given up", "rotor given up: 3", "(69) +1.25", "rotor 3 0.93"):
+        assert words in text, (words, text)

@@ -148,6 +148,8 @@ def calibrate(scenarios: str | list[str], flights: int, seed0: int, margin: floa
     per_flight, lo, hi = observed_extremes(((f.t, f.filtered) for f in runs), settings["start_time"])
     bounds = widen(lo, hi, margin)
     command = f"qfc calibrate {' '.join(names)} --flights {flights} --seed0 {seed0} --margin {margin:g}"
+    if duration is not None:
+        command += f" --duration {duration:g}"
     cal = Calibration(bounds, lo, hi, margin, settings, {
         "command": command, "scenario": ", ".join(s.name for s in scns), "flights": flights * len(scns),
         "seeds": seeds, "duration": duration or scn.duration,

@@ -17,6 +17,8 @@ the set-valued sign, chattering-free; qfc.observers.hosm). tools/observer_discre
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from qfc.config import Section
@@ -32,18 +34,19 @@ class FTSMO:
         self,
         params: QBall2Params,
         n_vehicles: int = 1,
-        lipschitz_xi: float = 10.0,
-        lipschitz_eta: float = 10.0,
+        lipschitz_xi: float | Sequence[float] = 10.0,
+        lipschitz_eta: float | Sequence[float] = 10.0,
         recursive: tuple[float, float, float] = LEVANT_RECURSIVE,
         discretization: str = "euler",
     ):
         self.p = params
-        self.gains_xi = levant_gains(lipschitz_xi, recursive)
-        self.gains_eta = levant_gains(lipschitz_eta, recursive)
-        # One differentiator over the six channels (x, y, z, phi, theta, psi): (6a)-(6c) and (6d)-(6f)
-        # have the same form, so a single step serves both.
-        gains = np.concatenate([np.tile(self.gains_xi[:, None], (1, 3)), np.tile(self.gains_eta[:, None], (1, 3))],
-                               axis=1)
+        # delta-bar per channel (x, y, z, phi, theta, psi); a number stands for its three channels.
+        deltas = np.concatenate([np.broadcast_to(np.asarray(lipschitz_xi, float), (3,)),
+                                 np.broadcast_to(np.asarray(lipschitz_eta, float), (3,))])
+        # One differentiator over the six channels: (6a)-(6c) and (6d)-(6f) have the same form, so a single step
+        # serves both.
+        gains = np.stack([levant_gains(float(d), recursive) for d in deltas], axis=1)  # (3, 6)
+        self.gains_xi, self.gains_eta = gains[:, :3], gains[:, 3:]
         self.hosm = SecondOrderDifferentiator(n_vehicles, 6, gains, discretization)
         self._gravity = np.array([0.0, 0.0, params.g])
         self._damping = np.concatenate([params.Lambda_xi, params.Lambda_eta])
@@ -55,8 +58,13 @@ class FTSMO:
         s.check_known({"type", "delta", "delta_xi", "delta_eta", "recursive_coefficients", "discretization"})
         delta = s.number("delta", 10.0, lo=0.0, lo_open=True)
         rec = s.vector("recursive_coefficients", 3, LEVANT_RECURSIVE, lo=0.0)
-        return cls(params, n, s.number("delta_xi", delta, lo=0.0, lo_open=True),
-                   s.number("delta_eta", delta, lo=0.0, lo_open=True), tuple(rec),
+        per_channel = []
+        for key in ("delta_xi", "delta_eta"):  # a number, or one per channel (x, y, z) / (phi, theta, psi)
+            values = s.vector(key, 3, [delta] * 3, lo=0.0)
+            if min(values) <= 0:
+                raise s._fail(key, "must be > 0")
+            per_channel.append(values[0] if len(set(values)) == 1 else values)
+        return cls(params, n, per_channel[0], per_channel[1], tuple(rec),
                    s.string("discretization", "euler", choices=DISCRETIZATIONS))
 
     def step(self, meas: Measurement, wrench: Wrench, dt: float) -> StateEstimate:

@@ -8,8 +8,8 @@ Every tick, per vehicle, between the diagnoser and the controllers (:meth:`Super
      some 50-80 ms after an onset that would tip the vehicle before the Ch. 3 diagnoser answers;
    - otherwise the Ch. 3 diagnoser's identification (45), where its alarm A_i is up (small faults the fast
      estimator does not see; and ``loe_source = "identification"``, the thesis's FAC, uses only this).
-   A newly accommodated rotor's gamma follows every rise of its target at ``loe_rate`` per second for
-   ``attack_time`` (the fast estimate converges from below); otherwise it follows the target through a
+   A rotor newly accommodated on the fast estimate follows every rise of its target at ``loe_rate`` per second
+   for ``attack_time`` (the fast estimate converges from below); otherwise gamma follows the target through a
    first-order lag (``loe_time_constant``), still rate-limited.
 2. Rotor failure. A rotor whose target reaches ``failure_loe`` is given up (mode rotor_failure): Algorithm 3
    on (11b)'s moments (qfc.controllers.rotor_failure.algorithm3), the three-rotor allocation (qfc.allocation),
@@ -67,7 +67,7 @@ class SupervisorSettings:
     accommodation: bool = True  # FAC (52) on partial losses
     rotor_failure: bool = True  # Ch. 5 control of a failed rotor
     loe_source: str = "fast"  # "fast": abrupt-change estimator first, else (45); "identification": (45) only
-    failure_loe: float = 0.8  # gamma at which a rotor is given up
+    failure_loe: float = 0.75  # gamma at which a rotor is given up
     loe_time_constant: float = 0.1  # s, first-order lag of the accommodated gamma once it is accommodated
     loe_rate: float = 50.0  # 1/s, its largest rate of change
     attack_time: float = 0.15  # s after the onset during which gamma follows every rise of its target at once
@@ -128,13 +128,12 @@ class Supervisor:
         self.margins = np.full((n_vehicles, 3), np.nan)  # averaged (69), (71) margins
         self._violated = np.zeros(n_vehicles)  # s a constraint has been violated
         self.touchdown = np.full(n_vehicles, np.nan)  # t of touchdown
+        self.switched = np.zeros(n_vehicles, dtype=bool)  # a rotor was given up or taken back this tick
         # Hand-over slew limit: since when, and the thrusts of the last tick.
         self._handover_start = np.full(n_vehicles, -np.inf)
-        self._prev_failed = np.zeros(n_vehicles, dtype=int)
         self._last_thrust = np.full((n_vehicles, 4), np.nan)
         self._shift_loe = np.zeros((n_vehicles, 4))  # gamma the observer's model had at the last transfer
         self._shift_suspected = np.zeros((n_vehicles, 4), dtype=bool)
-        self._shift_failed = np.zeros(n_vehicles, dtype=int)
         self._MT = mixer_matrix(params).T
         self._lock = threading.Lock()
         self._land_requests: list[str] = []  # from other threads (the GCS view); read on the next tick
@@ -167,6 +166,7 @@ class Supervisor:
     def decide(self, meas: Measurement, est: StateEstimate, diagnosis: Diagnosis, fast: FaultEstimate | None,
                ref: Reference, dt: float) -> SupervisorDecision:
         s, t = self.s, meas.t
+        failed_before = self.failed.copy()
         with self._lock:
             requests, self._land_requests = self._land_requests, []
         flying = self.modes < EMERGENCY_LANDING
@@ -212,10 +212,11 @@ class Supervisor:
         # move of gamma moves the observer's disturbance estimate with it), rate-limited; a given-up rotor jumps
         # to 1 (the hand-over's slew limit smooths the thrusts).
         step = target - self.loe
-        fresh = (self.loe == 0) & (target > 0)
+        fresh = (self.loe == 0) & (target > 0) & (source == 2)
         self._attack_since = np.where(fresh, t, np.where(target > 0, self._attack_since, np.inf))
-        # The first estimates after an onset come from a filter that is still converging and lie low: for
-        # attack_time the accommodated gamma follows every rise at once (rate-limited); falls, and everything
+        # The fast estimator's first estimates after an onset come from a filter that is still converging and lie
+        # low: for attack_time the accommodated gamma follows every rise at once (rate-limited); falls, (45)'s
+        # estimates (which can spike when an alarm rises: a FAC flight of fac_table8 was lost), and everything
         # after, through the lag.
         attack = (t - self._attack_since < s.attack_time) & (step > 0)
         if s.loe_time_constant > 0:
@@ -248,6 +249,7 @@ class Supervisor:
             reference.yaw_rate[free] = est.eta2[free, 2]
             reference.yaw_acceleration[free] = 0.0
             reference.yaw_free = free.copy()
+        self.switched = self.failed != failed_before
         self.last = SupervisorDecision(self.modes.copy(), self.failed.copy(), self.loe.copy(), self.margins.copy(),
                                        reference)
         return self.last
@@ -275,10 +277,9 @@ class Supervisor:
         self._shift_loe = self.loe.copy()
         edges = switched = np.zeros(self.n, dtype=bool)
         if fast is not None:
-            switched = (self.failed != self._shift_failed) & (self.modes < EMERGENCY_LANDING)
+            switched = self.switched & (self.modes < EMERGENCY_LANDING)
             edges = np.any(fast.suspected != self._shift_suspected, axis=1) & (self.modes < EMERGENCY_LANDING)
             self._shift_suspected = fast.suspected.copy()
-        self._shift_failed = self.failed.copy()
         if not np.any(d_gamma) and not np.any(edges):
             return None
         wrench = (d_gamma * thrust) @ self._MT  # (sum f, tau) of the newly modelled loss
@@ -306,8 +307,7 @@ class Supervisor:
 
     def allocate(self, allocation, wrench: Wrench, t: float) -> RotorThrusts:
         """The allocation for this tick's decision, slew-limited at hand-overs and spun down after touchdown."""
-        changed = self.failed != self._prev_failed
-        self._handover_start[changed] = t
+        self._handover_start[self.switched] = t
         out = allocation.step(wrench, 1.0 - self.loe, self.failed)
         moving = np.flatnonzero((t - self._handover_start < self.s.handover_time) & ~np.isnan(self._last_thrust[:, 0]))
         if moving.size:
@@ -318,7 +318,6 @@ class Supervisor:
         if np.any(down):
             ramp = np.clip(1.0 - (t - self.touchdown[down]) / self.landing.s.spin_down_time, 0.0, 1.0)
             out.thrust[down] *= ramp[:, None]
-        self._prev_failed = self.failed.copy()
         self._last_thrust = out.thrust.copy()
         return out
 

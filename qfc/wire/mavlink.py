@@ -38,6 +38,14 @@ GCS_COMPID = mavlink2.MAV_COMP_ID_MISSIONPLANNER
 ARMED_FLAG = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 LOCKSTEP_FLAG = 1
 
+# HIL_ACTUATOR_CONTROLS.time_usec of a command that answers no pose (the companion's hello before the first pose,
+# its disarm on the way out): no pose is ever stamped with it, so a plant that matches answers by time_usec cannot
+# take either for the answer to pose 0.
+NO_POSE_USEC = 2**64 - 1
+# HEARTBEAT.system_status with which the plant says its flight is over (then the companion exits 0; poses that
+# stop without it are a lost plant).
+FLIGHT_OVER_STATUS = mavlink2.MAV_STATE_POWEROFF
+
 MAX_DATAGRAM = 2048
 QUATERNION_NORM_TOLERANCE = 0.1  # a quaternion further than this from unit norm is refused
 

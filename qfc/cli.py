@@ -5,6 +5,7 @@
     qfc demo     plant + companion as two processes, then the RMS table from the truth log
     qfc inject   inject or clear rotor faults in a running plant
     qfc land     tell a flying companion to land (MAV_CMD_NAV_LAND to its GCS port)
+    qfc keygen   write a MAVLink 2 signing key file (--key PATH on sitl, fly, inject, land; or QFC_KEY)
     qfc modules  list the module names a config can choose
     qfc calibrate  fault-free flights -> the fault diagnoser's disturbance bounds (41), D (40)
     qfc report fd  fault diagnosis scored against the truth over seeded flights, Figs 13-18
@@ -16,27 +17,58 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
 
-from qfc.config import ConfigError, parse_address
+from qfc.argtypes import (
+    ADDRESS,
+    COUNT,
+    MAV_FLOAT,
+    PORT,
+    SECONDS,
+    SEED,
+    SIM_TIME,
+    Number,
+    OneLineParser,
+    OptionError,
+    check_numeric_options,
+    print_error,
+)
+from qfc.config import ConfigError
 
 DEFAULT_PORT = 14560
-
+KEY_ENV = "QFC_KEY"  # the key file used when no --key is given
+DEFAULT_KEY_PATH = "~/.config/qfc/mavlink.key"  # where `qfc keygen` writes without a PATH or QFC_KEY
+UNAUTHENTICATED = {
+    "sitl": "any local process can fly the vehicle, take its pose stream and inject faults",
+    "fly": "any local process can feed the companion poses, and land it through its GCS port",
+    "inject": "sending unsigned; a plant with a key ignores it",
+    "land": "sending unsigned; a companion with a key ignores it",
+}
 
 
 def _add_scenario(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", metavar="NAME|FILE",
                    help="scenario from configs/scenarios/ (or a path): profile, trajectory, disturbances, "
                         "faults, duration, seed")
-    p.add_argument("--duration", type=float, help="flight length in s (overrides the scenario)")
+    p.add_argument("--duration", type=SECONDS, help="flight length in s (overrides the scenario)")
+
+
+def _add_key(p: argparse.ArgumentParser) -> None:
+    """--key PATH / --no-key: MAVLink 2 signing of this process's links."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--key", type=Path, metavar="PATH",
+                   help=f"sign every MAVLink frame with this key file (`qfc keygen`) and refuse unsigned ones "
+                        f"(default: ${KEY_ENV} if set, else unsigned)")
+    g.add_argument("--no-key", action="store_true", help=f"unsigned even if ${KEY_ENV} is set")
 
 
 def build_parser() -> argparse.ArgumentParser:
     from qfc.telemetry.options import add_ground_verbs, add_telemetry_options
 
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="qfc",
         description="Fault-tolerant flight-controller companion and SITL plant for the Quanser QBall2. "
                     "Poses and thrusts travel over MAVLink 2 on UDP.",
@@ -51,18 +83,19 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario(p)
     p.add_argument("--profile", help="plant profile in configs/sitl/ (ideal, realistic); default: the "
                                      "scenario's, else realistic")
-    p.add_argument("--seed", type=int, help="random seed (noise, gusts); the same seed gives the same flight")
+    p.add_argument("--seed", type=SEED, help="random seed (noise, gusts); the same seed gives the same flight")
     p.add_argument("--gusts", action=argparse.BooleanOptionalAction, default=None, help="lab-fan wind gusts")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT,
+    p.add_argument("--port", type=PORT, default=DEFAULT_PORT,
                    help=f"UDP port to bind (default {DEFAULT_PORT}; 0 picks a free one)")
     p.add_argument("--log", type=Path, help="truth log CSV (default runs/truth-<time>.csv)")
     p.add_argument("--realtime", action="store_true", help="step on the wall clock instead of lockstep")
     p.add_argument("--strict-lockstep", action="store_true",
                    help="send each pose only after the previous step (by default, poses the mocap delay already "
                         "fixes go out ahead so that plant and companion compute at once; same flight either way)")
-    p.add_argument("--idle-timeout", type=float, default=30.0,
+    p.add_argument("--idle-timeout", type=SECONDS, default=30.0,
                    help="give up after this many seconds without a companion (default 30)")
+    _add_key(p)
     add_telemetry_options(p, "plant")
 
     p = sub.add_parser("fly", help="run the companion loop", description=(
@@ -72,12 +105,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="companion config in configs/companion/ (default: the scenario's, "
                                     "else default)")
     p.add_argument("--trajectory", help="trajectory type, overriding the config (see `qfc modules`)")
-    p.add_argument("--plant", type=parse_address, default=("127.0.0.1", DEFAULT_PORT),
-                   help=f"plant address HOST:PORT (default 127.0.0.1:{DEFAULT_PORT})")
-    p.add_argument("--port", type=int, default=0, help="local UDP port (default: any free one)")
+    p.add_argument("--plant", type=ADDRESS, default=("127.0.0.1", DEFAULT_PORT),
+                   help=f"plant address HOST:PORT (default 127.0.0.1:{DEFAULT_PORT}); poses are taken from it only")
+    p.add_argument("--port", type=PORT, default=0, help="local UDP port (default: any free one)")
     p.add_argument("--realtime", action="store_true", help="real-time mode (the plant steps on the wall clock)")
-    p.add_argument("--idle-timeout", type=float, default=5.0,
+    p.add_argument("--idle-timeout", type=SECONDS, default=5.0,
                    help="stop after this many seconds without a pose (default 5)")
+    _add_key(p)
     add_telemetry_options(p, "companion")
 
     p = sub.add_parser("demo", help="fly a scenario with plant and companion as two processes", description=(
@@ -86,23 +120,26 @@ def build_parser() -> argparse.ArgumentParser:
         "ground-truth log."))
     _add_scenario(p)
     p.add_argument("--realtime", action="store_true", help="fly on the wall clock instead of lockstep")
-    p.add_argument("--seed", type=int, help="random seed (overrides the scenario)")
-    p.add_argument("--out", type=Path, help="folder for the logs (default runs/demo-<time>)")
+    p.add_argument("--seed", type=SEED, help="random seed (overrides the scenario)")
+    p.add_argument("--out", type=Path, help="folder for the logs and the flight's signing key (default "
+                                            "runs/demo-<time>)")
 
     p = sub.add_parser("inject", help="inject or clear rotor faults in a running plant", description=(
         "Talk to a running plant over MAVLink. `loe` sets a partial loss of effectiveness (PARAM_SET), "
         "`off` fails a whole rotor (MAV_CMD_INJECT_FAILURE), `clear` removes every fault. Prints what the "
         "plant acknowledged; exits 1 if it refused, 2 if nothing answered."))
     link = argparse.ArgumentParser(add_help=False)
-    link.add_argument("--plant", type=parse_address, default=("127.0.0.1", DEFAULT_PORT),
+    link.add_argument("--plant", type=ADDRESS, default=("127.0.0.1", DEFAULT_PORT),
                       help=f"plant address HOST:PORT (default 127.0.0.1:{DEFAULT_PORT})")
-    link.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for each answer (default 2)")
+    link.add_argument("--timeout", type=SECONDS, default=2.0, help="seconds to wait for each answer (default 2)")
+    _add_key(link)
     isub = p.add_subparsers(dest="fault", required=True, metavar="FAULT")
     q = isub.add_parser("loe", help="partial loss of effectiveness of one rotor", parents=[link])
     q.add_argument("--rotor", type=int, required=True, choices=(1, 2, 3, 4))
-    q.add_argument("--value", type=float, required=True, help="gamma in [0, 1] (0.2 = 20 %% loss)")
-    q.add_argument("--at", type=float, help="start at this sim time in s (default: now)")
-    q.add_argument("--until", type=float, help="end at this sim time in s (default: never)")
+    q.add_argument("--value", type=MAV_FLOAT, required=True,
+                   help="gamma in [0, 1] (0.2 = 20 %% loss); the plant checks the range")
+    q.add_argument("--at", type=SIM_TIME, help="start at this sim time in s (default: now)")
+    q.add_argument("--until", type=SIM_TIME, help="end at this sim time in s (default: never)")
     q = isub.add_parser("off", help="complete failure of one rotor", parents=[link])
     q.add_argument("--rotor", type=int, required=True, choices=(1, 2, 3, 4))
     q = isub.add_parser("clear", help="clear faults (all rotors, or --rotor N)", parents=[link])
@@ -113,9 +150,19 @@ def build_parser() -> argparse.ArgumentParser:
         "QGroundControl or MAVProxy (`long MAV_CMD_NAV_LAND`) would. The supervisor flies the spiral-in "
         "landing from where the vehicle is and spins the rotors down at touchdown. Exits 0 if accepted, 1 if "
         "refused (the reason is printed), 2 if nothing answered."))
-    p.add_argument("--gcs", type=parse_address, default=("127.0.0.1", 14551),
+    p.add_argument("--gcs", type=ADDRESS, default=("127.0.0.1", 14551),
                    help="the companion's GCS port HOST:PORT (default 127.0.0.1:14551)")
-    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for the answer (default 2)")
+    p.add_argument("--timeout", type=SECONDS, default=2.0, help="seconds to wait for the answer (default 2)")
+    _add_key(p)
+
+    p = sub.add_parser("keygen", help="write a MAVLink 2 signing key file", description=(
+        "Write a new signing key: 32 random bytes as 64 hex characters, mode 0600. Give it to every process of "
+        f"a flight with --key PATH (or export {KEY_ENV}=PATH): each then signs what it sends and refuses "
+        "unsigned, wrongly signed and replayed frames. A ground station gets the same key with "
+        "MAVProxy's `signing key $(cat PATH)`."))
+    p.add_argument("path", nargs="?", type=Path, metavar="PATH",
+                   help=f"key file to write (default: ${KEY_ENV} if set, else {DEFAULT_KEY_PATH})")
+    p.add_argument("--force", action="store_true", help="replace an existing key file")
 
     p = sub.add_parser("calibrate", help="measure the fault diagnoser's disturbance bounds", description=(
         "Fly N fault-free seeded flights of a scenario (in-process, pose through the wire codec) with the "
@@ -125,14 +172,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", metavar="SCENARIO", nargs="+",
                    help="fault-free scenario with a [diagnoser] table; several (flying the same companion) give one "
                         "bounds file that covers them all")
-    p.add_argument("--flights", type=int, default=10, help="number of fault-free flights per scenario (default 10)")
-    p.add_argument("--seed0", type=int, default=1001,
+    p.add_argument("--flights", type=COUNT, default=10, help="number of fault-free flights per scenario (default 10)")
+    p.add_argument("--seed0", type=SEED, default=1001,
                    help="first seed (default 1001: apart from the evaluation seeds 1, 2, ...)")
-    p.add_argument("--margin", type=float, default=0.5,
+    p.add_argument("--margin", type=Number(float, 0.0), default=0.5,
                    help="bounds = (1 + margin) x observed extremes (default 0.5)")
     p.add_argument("--out", type=Path, help="bounds file to write")
-    p.add_argument("--duration", type=float, help="flight length in s (default: the scenario's)")
-    p.add_argument("--jobs", type=int, default=1, help="flights in parallel (default 1)")
+    p.add_argument("--duration", type=SECONDS, help="flight length in s (default: the scenario's)")
+    p.add_argument("--jobs", type=COUNT, default=1, help="flights in parallel (default 1)")
 
     p = sub.add_parser("report", help="evaluation reports (sub-commands)", description=(
         "Fly scenarios and print evaluation tables. `fd`: fault diagnosis against the plant's truth."))
@@ -142,10 +189,10 @@ def build_parser() -> argparse.ArgumentParser:
         "fault onset, alarm on/off times per rotor against the truth, false alarms, the RMS index (48) of "
         "gamma - gamma_hat with its mean percentage error (Table 7); save Figs 13-18 as PNG."))
     q.add_argument("scenario", metavar="SCENARIO", help="scenario with a [diagnoser] table")
-    q.add_argument("--seeds", type=int, default=5, help="number of seeded flights (default 5)")
-    q.add_argument("--seed0", type=int, default=1, help="first seed (default 1)")
-    q.add_argument("--duration", type=float, help="flight length in s (default: the scenario's)")
-    q.add_argument("--jobs", type=int, default=1, help="flights in parallel (default 1)")
+    q.add_argument("--seeds", type=COUNT, default=5, help="number of seeded flights (default 5)")
+    q.add_argument("--seed0", type=SEED, default=1, help="first seed (default 1)")
+    q.add_argument("--duration", type=SECONDS, help="flight length in s (default: the scenario's)")
+    q.add_argument("--jobs", type=COUNT, default=1, help="flights in parallel (default 1)")
     q.add_argument("--out", type=Path, help="folder for the PNG figures (default runs/fd-<scenario>-<time>)")
     q.add_argument("--no-plots", action="store_true", help="print the tables only")
     from qfc.controllers.compare import add_compare_parser
@@ -161,7 +208,35 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("modules", help="list the module names configs can choose")
     add_ground_verbs(sub)
+    check_numeric_options(parser)  # the verbs defined in other modules get the same checks
     return parser
+
+
+def signing_key(args) -> bytes | None:
+    """The signing secret of ``--key`` (else of $QFC_KEY; none with --no-key)."""
+    from qfc.wire.signing import KeyFileError, read_key
+
+    path, option = (args.key, "--key") if args.key is not None else (os.environ.get(KEY_ENV) or None, KEY_ENV)
+    if args.no_key or path is None:
+        return None
+    try:
+        return read_key(path)
+    except KeyFileError as exc:
+        raise OptionError(option, str(exc)) from None
+
+
+def warn_if_unsigned(verb: str, key: bytes | None) -> None:
+    """Without a key: one line on stderr saying that the link is unauthenticated and what that exposes."""
+    if key is None:
+        print(f"qfc {verb}: no signing key (--key PATH or {KEY_ENV}): the MAVLink link is unauthenticated; "
+              f"{UNAUTHENTICATED[verb]}", file=sys.stderr, flush=True)
+
+
+def bind_error_option(exc, port_option: str, host_option: str | None = None) -> OptionError:
+    """A failed bind (wire.BindError) as a user error of the option to blame: the host when it is not an
+    address of this machine, else the port (in use, not allowed)."""
+    blame = host_option if host_option is not None and exc.host_problem else port_option
+    return OptionError(blame, str(exc))
 
 
 def cmd_sitl(args) -> int:
@@ -184,8 +259,18 @@ def cmd_sitl(args) -> int:
 
     cfg = plant_config(profile, merge(overrides, extra), source)
     log = args.log or Path("runs") / f"truth-{time.strftime('%Y%m%d-%H%M%S')}.csv"
-    server = PlantServer(cfg, args.port, log, lockstep=not args.realtime, host=args.host,
-                         idle_timeout=args.idle_timeout, strict_lockstep=args.strict_lockstep)
+    key = signing_key(args)
+    from qfc.wire.mavlink import BindError
+
+    try:
+        server = PlantServer(cfg, args.port, log, lockstep=not args.realtime, host=args.host,
+                             idle_timeout=args.idle_timeout, strict_lockstep=args.strict_lockstep, signing=key)
+    except BindError as exc:
+        raise bind_error_option(exc, "--port", "--host") from None
+    except OSError as exc:
+        raise OptionError("--log" if args.log else "--log (default runs/)",
+                          f"cannot write {log}: {exc.strerror or exc}") from None
+    warn_if_unsigned("sitl", key)
     from qfc.telemetry.options import attach_plant_telemetry, close_all
 
     closers = attach_plant_telemetry(args, server)
@@ -219,13 +304,22 @@ def build_stack(scenario: str | None, config: str | None, trajectory: str | None
 
 def cmd_fly(args) -> int:
     from qfc.loop import Companion
+    from qfc.wire.mavlink import BindError
 
     stack, duration = build_stack(args.scenario, args.config, args.trajectory)
-    companion = Companion(stack, args.plant, lockstep=not args.realtime, bind=("127.0.0.1", args.port),
-                          duration=args.duration or duration, idle_timeout=args.idle_timeout)
+    key = signing_key(args)
+    try:
+        companion = Companion(stack, args.plant, lockstep=not args.realtime, bind=("127.0.0.1", args.port),
+                              duration=args.duration or duration, idle_timeout=args.idle_timeout, signing=key)
+    except BindError as exc:
+        raise bind_error_option(exc, "--port") from None
     from qfc.telemetry.options import attach_companion_telemetry, close_all
 
-    closers = attach_companion_telemetry(args, stack, companion)
+    try:
+        closers = attach_companion_telemetry(args, stack, companion)  # the GCS view takes the companion's key
+    except BindError as exc:  # (attach closed the companion's endpoint)
+        raise bind_error_option(exc, "--gcs-port") from None
+    warn_if_unsigned("fly", key)
     try:
         return companion.run()
     finally:
@@ -242,13 +336,30 @@ def cmd_demo(args) -> int:
 def cmd_inject(args) -> int:
     from qfc.inject import run_inject
 
-    return run_inject(args)
+    key = signing_key(args)
+    warn_if_unsigned("inject", key)
+    return run_inject(args, key)
 
 
 def cmd_land(args) -> int:
     from qfc.inject import run_land
 
-    return run_land(args)
+    key = signing_key(args)
+    warn_if_unsigned("land", key)
+    return run_land(args, key)
+
+
+def cmd_keygen(args) -> int:
+    from qfc.wire.signing import KeyFileError, write_key
+
+    path = args.path or Path(os.environ.get(KEY_ENV) or DEFAULT_KEY_PATH).expanduser()
+    try:
+        write_key(path, force=args.force)
+    except KeyFileError as exc:
+        raise OptionError("PATH", str(exc)) from None
+    print(f"qfc keygen: wrote a new signing key to {path} (mode 0600); give it to the plant, the companion and "
+          f"the ground tools with --key {path} or export {KEY_ENV}={path}")
+    return 0
 
 
 def cmd_calibrate(args) -> int:
@@ -296,13 +407,15 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     ground = getattr(args, "ground_handler", None)  # monitor, record, plot, router: qfc/telemetry/options.py
     handler = ground or {"sitl": cmd_sitl, "fly": cmd_fly, "demo": cmd_demo, "inject": cmd_inject, "land": cmd_land,
-               "modules": cmd_modules, "calibrate": cmd_calibrate, "report": cmd_report,
+               "keygen": cmd_keygen, "modules": cmd_modules, "calibrate": cmd_calibrate, "report": cmd_report,
                "synth": cmd_synth}[args.verb]
     try:
         return handler(args)
     except ConfigError as exc:
         print(f"qfc {args.verb}: config error: {exc}", file=sys.stderr)
         return 2
+    except OptionError as exc:
+        return print_error(args.verb, exc)
     except KeyboardInterrupt:
         return 130
 

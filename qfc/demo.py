@@ -1,4 +1,8 @@
-"""``qfc demo``: plant and companion as two processes over UDP loopback, then the RMS table (21)."""
+"""``qfc demo``: plant and companion as two processes over UDP loopback, then the RMS table (21).
+
+Each demo writes a fresh signing key (qfc.wire.signing) into its output folder and gives it to both processes,
+so that no other local process can fly the vehicle or feed the companion poses during the demo.
+"""
 
 from __future__ import annotations
 
@@ -6,10 +10,14 @@ import signal
 import time
 from pathlib import Path
 
+from qfc.argtypes import OptionError
 from qfc.metrics import format_table, index_table, tracking_errors
 from qfc.procs import fly_pair
 from qfc.scenario import load_scenario
+from qfc.wire.signing import KeyFileError, write_key
 from sitl.truthlog import read_truth
+
+KEY_FILE = "mavlink.key"  # the demo's signing key, in its output folder
 
 
 def run_demo(scenario: str, realtime: bool = False, duration: float | None = None, seed: int | None = None,
@@ -18,13 +26,18 @@ def run_demo(scenario: str, realtime: bool = False, duration: float | None = Non
 
     scn = load_scenario(scenario)
     out = out or Path("runs") / f"demo-{time.strftime('%Y%m%d-%H%M%S')}"
-    out.mkdir(parents=True, exist_ok=True)
+    key = out / KEY_FILE
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        write_key(key, force=True)
+    except (OSError, KeyFileError) as exc:
+        raise OptionError("--out", f"cannot write into {out}: {getattr(exc, 'strerror', None) or exc}") from None
     log = out / "truth.csv"
-    common = ["--scenario", scn.source] + (["--realtime"] if realtime else []) + \
+    common = ["--scenario", scn.source, "--key", str(key)] + (["--realtime"] if realtime else []) + \
         (["--duration", str(duration)] if duration else [])
     plant_args = common + (["--seed", str(seed)] if seed is not None else [])
     mode = "real time" if realtime else "lockstep"
-    print(f"qfc demo: {scn.name} ({scn.description}), {mode}; logs in {out}", flush=True)
+    print(f"qfc demo: {scn.name} ({scn.description}), {mode}; logs in {out}; links signed with {key}", flush=True)
     def on_term(signum, frame):
         raise KeyboardInterrupt
 

@@ -4,8 +4,11 @@ MAVProxy (``--master=udpout:127.0.0.1:N``), QGroundControl or a pymavlink client
 sends to every address that has sent it a datagram, and to the fixed ``targets`` (e.g. QGC's 14550).
 It sends, as system 1 / component AUTOPILOT1, a quad-rotor:
 
-- HEARTBEAT (1 Hz): base_mode armed + custom-mode flags, custom_mode = qfc.telemetry.mode.MODE_NUMBERS,
-  system_status ACTIVE (CRITICAL while a rotor alarm is up, STANDBY when disarmed);
+- HEARTBEAT (1 Hz), autopilot PX4 so that a stock MAVProxy or QGroundControl names the mode (``GCS_MODES``,
+  PX4's main/sub mode in custom_mode: nominal, accommodating, rotor_failure and disarmed show as OFFBOARD,
+  failsafe_hold as LOITER, emergency_landing, failsafe_land and landed as LAND; the qfc mode itself is in the
+  STATUSTEXT of each transition and in the telemetry), base_mode armed + custom-mode flags, system_status
+  ACTIVE (CRITICAL while a rotor alarm is up, STANDBY when disarmed);
 - SYS_STATUS (1 Hz): load = loop latency median / deadline (per mille), drop_rate_comm and errors_comm from
   the wire counters, errors_count1 = missed deadlines, errors_count2 = telemetry drops; no battery;
 - ATTITUDE and LOCAL_POSITION_NED (``rate_hz``, sim time): the measured pose in NED/FRD, rates and velocity
@@ -18,6 +21,10 @@ It takes COMMAND_LONG (or COMMAND_INT) MAV_CMD_NAV_LAND from any of them (QGroun
 ACCEPTED, or DENIED with a STATUSTEXT saying why (no supervisor, already landing or landed); other commands
 are UNSUPPORTED.
 
+With a signing key (the companion's, qfc.wire.signing) everything it sends is signed and it takes only signed
+frames: an unsigned ground station gets nothing back and cannot land the vehicle (the fixed ``targets`` still
+get the signed stream).
+
 Everything is packed and sent on a background thread (qfc.telemetry.queue): the loop's tap only copies a few
 numbers on due ticks.
 """
@@ -28,7 +35,6 @@ import time
 
 import numpy as np
 
-from qfc.supervisor.modes import MODE_NUMBERS
 from qfc.telemetry.mode import current_mode
 from qfc.telemetry.queue import BackgroundQueue
 from qfc.wire import frames
@@ -38,15 +44,44 @@ from qfc.wire.mavlink import mavlink2
 GCS_VIEW_COMPID = mavlink2.MAV_COMP_ID_AUTOPILOT1
 STATUSTEXT_LEN = 50
 
+# PX4's custom_mode (px4_custom_mode.h: main mode in bits 16-23, sub mode in bits 24-31) and the base_mode flags
+# PX4 sends with it, for each qfc mode: what MAVProxy (pymavlink's mode_string_v10) and QGroundControl show.
+PX4_OFFBOARD = (6, 0)  # PX4_CUSTOM_MAIN_MODE_OFFBOARD: an offboard computer flies the vehicle
+PX4_AUTO_LOITER = (4, 3)  # PX4_CUSTOM_MAIN_MODE_AUTO, PX4_CUSTOM_SUB_MODE_AUTO_LOITER (PX4's "Hold")
+PX4_AUTO_LAND = (4, 6)  # PX4_CUSTOM_MAIN_MODE_AUTO, PX4_CUSTOM_SUB_MODE_AUTO_LAND
+PX4_AUTO_FLAGS = (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_AUTO_ENABLED
+                  | mavlink2.MAV_MODE_FLAG_STABILIZE_ENABLED | mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED)
+GCS_MODES: dict[str, tuple[int, int]] = {
+    "disarmed": PX4_OFFBOARD, "nominal": PX4_OFFBOARD, "accommodating": PX4_OFFBOARD,
+    "rotor_failure": PX4_OFFBOARD, "emergency_landing": PX4_AUTO_LAND, "landed": PX4_AUTO_LAND,
+    "failsafe_hold": PX4_AUTO_LOITER, "failsafe_land": PX4_AUTO_LAND,  # the pose-loss failsafe (qfc.failsafe)
+}
+
+
+def heartbeat_message(mode: str, armed: bool, alarm: bool) -> mavlink2.MAVLink_message:
+    """The GCS view's HEARTBEAT in qfc mode ``mode`` (a mode not in ``GCS_MODES`` shows as OFFBOARD)."""
+    main, sub = GCS_MODES.get(mode, PX4_OFFBOARD)
+    status = (mavlink2.MAV_STATE_CRITICAL if alarm else
+              mavlink2.MAV_STATE_ACTIVE if armed else mavlink2.MAV_STATE_STANDBY)
+    return mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4,
+                                              PX4_AUTO_FLAGS | (wire.ARMED_FLAG if armed else 0),
+                                              (main << 16) | (sub << 24), status, 3)
+
 
 class GcsView:
+    """The GCS view of one vehicle of ``stack`` on UDP ``host``:``port``; ``signing``: the signing secret (default:
+    the companion's, that of its pose link)."""
+
     def __init__(self, stack, port: int, host: str = "127.0.0.1", targets: list[tuple[str, int]] | None = None,
-                 companion=None, rate_hz: float = 20.0, vehicle_index: int = 0, queue_length: int = 1024):
+                 companion=None, rate_hz: float = 20.0, vehicle_index: int = 0, queue_length: int = 1024,
+                 signing: bytes | None = None):
         self.stack = stack
         self.companion = companion
         self.vehicle_index = vehicle_index
         self.rate_hz = rate_hz
-        self.endpoint = wire.Endpoint((host, port), wire.COMPANION_SYSID, GCS_VIEW_COMPID)
+        if signing is None and companion is not None:
+            signing = companion.endpoint.signing_key
+        self.endpoint = wire.Endpoint((host, port), wire.COMPANION_SYSID, GCS_VIEW_COMPID, signing=signing)
         self.address = self.endpoint.address
         self.targets = list(targets or [])
         self.clients: dict[tuple[str, int], float] = {}  # address -> wall time last heard
@@ -139,11 +174,7 @@ class GcsView:
                 del self.clients[addr]  # a GCS that went quiet
         mode, _ = self._mode
         armed = self.companion.armed if self.companion is not None else True
-        base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (wire.ARMED_FLAG if armed else 0)
-        status = (mavlink2.MAV_STATE_CRITICAL if any(self._alarms) else
-                  mavlink2.MAV_STATE_ACTIVE if armed else mavlink2.MAV_STATE_STANDBY)
-        self._emit(mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_GENERIC,
-                                                      base, MODE_NUMBERS.get(mode, 255), status, 3))
+        self._emit(heartbeat_message(mode, armed, any(self._alarms)))
         load, drop_rate, errors, missed = 0, 0, 0, 0
         queue = getattr(self, "queue", None)  # the worker may wake before __init__ has stored it
         c = self.companion

@@ -1,9 +1,14 @@
 """``qfc inject``: fault injection into a running plant over MAVLink, as a ground station would; and ``qfc land``:
-MAV_CMD_NAV_LAND to a companion's GCS port. :class:`GcsClient` is the ground-station end of both."""
+MAV_CMD_NAV_LAND to a companion's GCS port. :class:`GcsClient` is the ground-station end of both: it takes
+answers from its peer only, and with a signing key signs what it sends (on a link id of its own, so that two
+ground tools with the same system and component ids are two signing streams) and refuses unsigned answers."""
 
 from __future__ import annotations
 
+import secrets
 import time
+
+import numpy as np
 
 from qfc.wire import mavlink as wire
 from qfc.wire.mavlink import mavlink2
@@ -17,9 +22,11 @@ class GcsClient:
     """A ground station's MAVLink link to one peer (a plant, or a companion's GCS view): send, await the answer,
     keep the STATUSTEXT that came with it."""
 
-    def __init__(self, peer: tuple[str, int], timeout: float):
+    def __init__(self, peer: tuple[str, int], timeout: float, signing: bytes | None = None):
+        peer = wire.resolve(peer)
         self.endpoint = wire.Endpoint(("127.0.0.1" if peer[0].startswith("127.") else "0.0.0.0", 0),
-                                      wire.GCS_SYSID, wire.GCS_COMPID, peer=peer)
+                                      wire.GCS_SYSID, wire.GCS_COMPID, peer=peer, peer_only=True, signing=signing,
+                                      link_id=1 + secrets.randbelow(255))
         self.timeout = timeout
         self.texts: list[str] = []
 
@@ -41,10 +48,15 @@ class GcsClient:
         raise NoAnswerError
 
     def set_param(self, name: str, value: float) -> tuple[bool, float]:
+        """PARAM_SET; (accepted, the value the plant holds now). Accepted: the plant holds the value sent (as a
+        float32) and said no "NAME refused"."""
+        texts_before = len(self.texts)
         self.endpoint.send(mavlink2.MAVLink_param_set_message(
             wire.PLANT_SYSID, wire.PLANT_COMPID, name.encode(), float(value), mavlink2.MAV_PARAM_TYPE_REAL32))
         ans = self._wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name)
-        return abs(ans.param_value - value) <= 1e-6 * max(1.0, abs(value)), ans.param_value
+        held = float(ans.param_value)
+        refused = any(t.startswith(f"{name} refused") for t in self.texts[texts_before:])
+        return bool(np.isfinite(value) and held == float(np.float32(value)) and not refused), held
 
     def inject_failure(self, failure_type: int, rotor: int) -> int:
         self.endpoint.send(mavlink2.MAVLink_command_long_message(
@@ -54,12 +66,14 @@ class GcsClient:
         return ans.result
 
 
+NO_ANSWER_HINT = {True: ", with the same key?", False: "? one with a signing key ignores unsigned requests"}
 RESULTS = {v: k.removeprefix("MAV_RESULT_") for k, v in vars(mavlink2).items() if k.startswith("MAV_RESULT_")
            and isinstance(v, int)}
 
 
-def run_inject(args) -> int:
-    inj = GcsClient(args.plant, args.timeout)
+def run_inject(args, signing: bytes | None = None) -> int:
+    """``qfc inject loe|off|clear``: 0 if the plant accepted everything, 1 if it refused, 2 if nothing answered."""
+    inj = GcsClient(args.plant, args.timeout, signing)
     ok = True
     try:
         if args.fault == "loe":
@@ -85,7 +99,7 @@ def run_inject(args) -> int:
             ok = result == mavlink2.MAV_RESULT_ACCEPTED
     except NoAnswerError:
         print(f"qfc inject: no answer from a plant at {args.plant[0]}:{args.plant[1]} within {args.timeout:g} s "
-              "(is `qfc sitl` running there?)")
+              f"(is `qfc sitl` running there{NO_ANSWER_HINT[signing is not None]})")
         return 2
     finally:
         for text in inj.texts:
@@ -94,9 +108,9 @@ def run_inject(args) -> int:
     return 0 if ok else 1
 
 
-def run_land(args) -> int:
+def run_land(args, signing: bytes | None = None) -> int:
     """``qfc land``: COMMAND_LONG MAV_CMD_NAV_LAND to the companion's GCS view, as QGroundControl sends it."""
-    link = GcsClient(args.gcs, args.timeout)
+    link = GcsClient(args.gcs, args.timeout, signing)
     try:
         link.endpoint.send(mavlink2.MAVLink_command_long_message(
             wire.COMPANION_SYSID, mavlink2.MAV_COMP_ID_AUTOPILOT1, mavlink2.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0))
@@ -105,7 +119,8 @@ def run_land(args) -> int:
         return 0 if ans.result == mavlink2.MAV_RESULT_ACCEPTED else 1
     except NoAnswerError:
         print(f"qfc land: no answer from a companion's GCS port at {args.gcs[0]}:{args.gcs[1]} within "
-              f"{args.timeout:g} s (is `qfc fly --gcs-port {args.gcs[1]}` running?)")
+              f"{args.timeout:g} s (is `qfc fly --gcs-port {args.gcs[1]}` running"
+              f"{NO_ANSWER_HINT[signing is not None]})")
         return 2
     finally:
         for text in link.texts:

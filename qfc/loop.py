@@ -195,15 +195,16 @@ class Companion:
         duration: float | None = None,
         idle_timeout: float = 5.0,
         verbose: bool = True,
+        signing: bytes | None = None,
     ):
         self.stack = stack
         self.lockstep = lockstep
         self.duration = duration
         self.idle_timeout = idle_timeout
         self.verbose = verbose
-        self.endpoint = wire.Endpoint(
+        self.endpoint = wire.Endpoint(  # only the plant's address, signed with ``signing`` (qfc.wire.signing) if set
             bind, wire.COMPANION_SYSID, wire.COMPANION_COMPID, peer=plant,
-            expected={"ATT_POS_MOCAP": wire.PLANT_SYSID},
+            expected={"ATT_POS_MOCAP": wire.PLANT_SYSID}, peer_only=True, signing=signing,
         )
         self.unwrap = YawUnwrapper(1)
         self.stats = LoopStats(stack.dt_nominal)

@@ -3,7 +3,15 @@
 Lockstep (as PX4 SITL): the plant owns the clock; it sends the pose of step k and steps only when the
 HIL_ACTUATOR_CONTROLS answering that pose (time_usec echoed) arrives. Real time: the plant steps on the
 wall clock with the latest command; if commands stop for ``command_timeout`` the rotors spin down, as an
-ESC would.
+ESC would; if the plant process itself falls more than STALL_REANCHOR behind the wall clock (stopped, starved)
+the simulated world pauses with it instead of replaying the lost time at full speed. When the flight has run
+its duration the plant tells its companion so with a few HEARTBEATs
+whose system_status is wire.FLIGHT_OVER_STATUS.
+
+The companion is bound once per flight (:class:`CommandGate`): the first valid, fresh HIL_ACTUATOR_CONTROLS
+(signed, with a key) from system id 1 fixes the address poses go to and the only address commands are taken
+from. Ground stations (:class:`GroundStations`) get a HEARTBEAT a second while they talk to the plant; a full
+parameter list goes to each at most once a second (:class:`RequestLimiter`).
 
 Fault injection (answered to whoever sent it):
 - COMMAND_LONG MAV_CMD_INJECT_FAILURE (420): param1 = FAILURE_UNIT_SYSTEM_MOTOR (101), param2 =
@@ -32,12 +40,100 @@ from sitl.truthlog import TruthLog
 
 PARAM_REAL32 = mavlink2.MAV_PARAM_TYPE_REAL32
 LOCKSTEP_AHEAD = 2  # poses sent ahead of the one being answered, when the mocap delay allows it
+STALL_REANCHOR = 0.1  # s behind real time after which a real-time plant takes its own stall as a pause
+GROUND_STATION_WINDOW = 10.0  # s: a ground station is an address that talked to the plant this recently
+MAX_GROUND_STATIONS = 4  # HEARTBEAT goes to at most this many (the least recently heard gives way)
+PARAM_LIST_INTERVAL = 1.0  # s: at most one full parameter list per sender in this time
+FLIGHT_OVER_REPEATS = 3  # end-of-flight HEARTBEATs to the companion, FLIGHT_OVER_GAP s apart
+FLIGHT_OVER_GAP = 0.01
+GROUND_STATION_TYPES = ("COMMAND_LONG", "PARAM_SET", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "HEARTBEAT")
 
 
 class StopFlightError(Exception):
     """The plant cannot go on (no companion, or it stopped answering)."""
 
     pass
+
+
+class CommandGate:
+    """Which HIL_ACTUATOR_CONTROLS the plant may fly, and who its companion is (bound once per flight).
+
+    A command gets through if it comes from the bound companion (or, before one is bound, from anyone), every
+    control is finite and in [0, 1] (refused, never clipped), and it is fresh: a hello (disarmed, time_usec
+    wire.NO_POSE_USEC, or 0 from a companion older than NO_POSE_USEC) or stamped no later than the newest pose
+    sent. The first command that gets through binds its sender. A refused command is counted by reason in
+    ``counters`` (unbound_sender, nonfinite, out_of_range, future) and changes nothing: no binding, no clock.
+    Malformed, unsigned and wrong-system-id datagrams never get here (wire.Endpoint drops them).
+    """
+
+    def __init__(self, counters: wire.WireCounters):
+        self.counters = counters
+        self.companion: tuple[str, int] | None = None
+        self.newest_pose_usec: int | None = None
+
+    def pose_sent(self, time_usec: int) -> None:
+        if self.newest_pose_usec is None or time_usec > self.newest_pose_usec:
+            self.newest_pose_usec = time_usec
+
+    def admit(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> wire.ActuatorCommand | None:
+        """The command ``msg`` from ``addr`` if the plant may act on it, else None (counted)."""
+        reason = "unbound_sender" if self.companion is not None and addr != self.companion else \
+            wire.actuator_refusal(msg)
+        cmd = wire.decode_actuators(msg) if reason is None else None
+        if cmd is not None and not wire.is_hello(cmd) and \
+                (self.newest_pose_usec is None or cmd.time_usec > self.newest_pose_usec):
+            reason, cmd = "future", None
+        if cmd is None:
+            self.counters[reason] += 1
+            return None
+        if self.companion is None:
+            self.companion = addr
+        return cmd
+
+
+class GroundStations:
+    """The addresses that talked to the plant as a ground station (COMMAND_LONG, PARAM_*, HEARTBEAT) in the
+    last ``window`` s, at most ``limit`` of them: the plant's HEARTBEAT goes to these."""
+
+    def __init__(self, window: float = GROUND_STATION_WINDOW, limit: int = MAX_GROUND_STATIONS,
+                 clock: Callable[[], float] = time.monotonic):
+        self.window, self.limit, self.clock = window, limit, clock
+        self.last_heard: dict[tuple[str, int], float] = {}
+
+    def heard(self, addr: tuple[str, int]) -> None:
+        self.last_heard.pop(addr, None)
+        self.last_heard[addr] = self.clock()  # newest last
+        while len(self.last_heard) > self.limit:
+            del self.last_heard[next(iter(self.last_heard))]
+
+    def current(self) -> list[tuple[str, int]]:
+        now = self.clock()
+        for addr in [a for a, t in self.last_heard.items() if now - t > self.window]:
+            del self.last_heard[addr]
+        return list(self.last_heard)
+
+
+class RequestLimiter:
+    """At most one answer per ``interval`` s to each sender (a PARAM_REQUEST_LIST flood gets one list a second
+    back, less than its own size); the table of senders holds at most ``limit`` recent ones."""
+
+    def __init__(self, interval: float = PARAM_LIST_INTERVAL, limit: int = 64,
+                 clock: Callable[[], float] = time.monotonic):
+        self.interval, self.limit, self.clock = interval, limit, clock
+        self.last_answered: dict[tuple[str, int], float] = {}
+
+    def allow(self, addr: tuple[str, int]) -> bool:
+        now = self.clock()
+        last = self.last_answered.get(addr)
+        if last is not None and now - last < self.interval:
+            return False
+        if last is None and len(self.last_answered) >= self.limit:
+            for a in [a for a, t in self.last_answered.items() if now - t >= self.interval]:
+                del self.last_answered[a]
+            if len(self.last_answered) >= self.limit:
+                return False
+        self.last_answered[addr] = now
+        return True
 
 
 class PlantServer:
@@ -51,6 +147,7 @@ class PlantServer:
         idle_timeout: float = 30.0,
         verbose: bool = True,
         strict_lockstep: bool = False,
+        signing: bytes | None = None,
     ):
         self.cfg = cfg
         self.plant = Plant(cfg)
@@ -64,15 +161,23 @@ class PlantServer:
             wire.PLANT_SYSID,
             wire.PLANT_COMPID,
             expected={"HIL_ACTUATOR_CONTROLS": wire.COMPANION_SYSID},
-            learn_peer=True,
+            signing=signing,
         )
-        self.log = TruthLog(log_path)
+        self.gate = CommandGate(self.endpoint.counters)
+        self.ground = GroundStations()
+        self.param_lists = RequestLimiter()
+        try:
+            self.log = TruthLog(log_path)
+        except BaseException:
+            self.endpoint.close()
+            raise
         self.command = np.zeros((1, 4))
         self.armed = False
         self.last_command_wall = -np.inf
         self.last_heartbeat = 0.0
         self.staged = {i: {"AT": 0.0, "END": -1.0, "VAL": 0.0} for i in range(1, 5)}
         self.stale = 0
+        self.stalls = 0  # real time: times the process fell STALL_REANCHOR behind and the clock was re-anchored
         self.last_command_usec = 0  # time stamp of the newest command applied
         self.steps = 0
         self._stop = False
@@ -182,8 +287,9 @@ class PlantServer:
             ack(mavlink2.MAV_RESULT_UNSUPPORTED, f"failure type {ftype:g} not supported (off=1, ok=0)")
 
     def apply(self, cmd: wire.ActuatorCommand) -> None:
-        """Hold ``cmd`` from now on (zero thrust unless armed)."""
-        self.last_command_usec = cmd.time_usec
+        """Hold ``cmd`` from now on (zero thrust unless armed); a hello sets no clock."""
+        if not wire.is_hello(cmd):
+            self.last_command_usec = cmd.time_usec
         self.armed = cmd.armed
         self.command = cmd.thrust_fraction[None, :] * self.cfg.vehicle.T_max if cmd.armed else 0 * self.command
         self.last_command_wall = time.monotonic()
@@ -198,10 +304,10 @@ class PlantServer:
         for msg, addr in msgs:
             mtype = msg.get_type()
             if mtype == "HIL_ACTUATOR_CONTROLS":
-                cmd = wire.decode_actuators(msg)
+                cmd = self.gate.admit(msg, addr)
                 if cmd is None:
-                    self.endpoint.counters["nonfinite"] += 1
                     continue
+                self.endpoint.peer = self.gate.companion  # poses go to the bound companion only
                 if self.lockstep and answer_time is not None:
                     # A lockstep answer echoes a pose not yet stepped and is armed: the companion's hello and its
                     # disarm on the way out carry a pose's time stamp too, but stepping on them made seeded
@@ -218,11 +324,17 @@ class PlantServer:
                     continue
                 self.apply(cmd)
                 answered = True
-            elif mtype == "COMMAND_LONG":
+                continue
+            if mtype in GROUND_STATION_TYPES and addr != self.gate.companion:
+                self.ground.heard(addr)
+            if mtype == "COMMAND_LONG":
                 self.handle_command(msg, addr)
             elif mtype == "PARAM_SET":
                 self.handle_param_set(msg, addr)
             elif mtype == "PARAM_REQUEST_LIST":
+                if not self.param_lists.allow(addr):
+                    self.endpoint.counters["rate_limited"] += 1
+                    continue
                 for name in self.params():
                     self.send_param(name, addr)
             elif mtype == "PARAM_REQUEST_READ":
@@ -232,16 +344,28 @@ class PlantServer:
         return answered
 
     # ---------------------------------------------------------------- loop
+    def heartbeat_message(self, status: int = mavlink2.MAV_STATE_ACTIVE) -> mavlink2.MAVLink_message:
+        return mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_GENERIC,
+                                                  wire.ARMED_FLAG if self.armed else 0, 0, status, 3)
+
     def heartbeat(self) -> None:
+        """Once a second: HEARTBEAT to the companion and to the ground stations that talk to the plant."""
         now = time.monotonic()
         if now - self.last_heartbeat >= 1.0:
             self.last_heartbeat = now
-            self.endpoint.send(
-                mavlink2.MAVLink_heartbeat_message(
-                    mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_GENERIC,
-                    wire.ARMED_FLAG if self.armed else 0, 0, mavlink2.MAV_STATE_ACTIVE, 3,
-                )
-            )
+            msg = self.heartbeat_message()
+            self.endpoint.send(msg)
+            for addr in self.ground.current():
+                if addr != self.gate.companion:
+                    self.endpoint.send(msg, addr)
+
+    def flight_over(self) -> None:
+        """The flight has run its duration: tell the companion (a few times, UDP may lose one)."""
+        msg = self.heartbeat_message(wire.FLIGHT_OVER_STATUS)
+        for i in range(FLIGHT_OVER_REPEATS if self.gate.companion is not None else 0):
+            if i:
+                time.sleep(FLIGHT_OVER_GAP)
+            self.endpoint.send(msg)
 
     def send_pose(self, k: int | None = None) -> int:
         """Send the pose of step k (default: the current step); returns its time stamp."""
@@ -249,7 +373,8 @@ class PlantServer:
         position, eta1 = self.plant.measurement(k)
         time_usec = self.stamp(k)
         self._last_pose = wire.pose_message(time_usec, position[0], eta1[0])
-        self.endpoint.send(self._last_pose)
+        if self.endpoint.send(self._last_pose):
+            self.gate.pose_sent(time_usec)
         return time_usec
 
     def advance(self) -> None:
@@ -262,8 +387,9 @@ class PlantServer:
 
     def wait_for_peer(self) -> None:
         deadline = time.monotonic() + self.idle_timeout
-        while self.endpoint.peer is None and not self._stop:
+        while self.gate.companion is None and not self._stop:
             self.handle(self.endpoint.poll(0.1))
+            self.heartbeat()  # ground stations that talk to a waiting plant see it alive
             if time.monotonic() > deadline:
                 raise StopFlightError(f"no companion talked to the plant within {self.idle_timeout:g} s")
 
@@ -293,6 +419,7 @@ class PlantServer:
             last_resend = waiting_since
             while not self._stop and t_usec not in self.pending:
                 self.handle(self.endpoint.poll(0.2), answer_time=t_usec)
+                self.heartbeat()
                 now = time.monotonic()
                 if now - waiting_since > self.idle_timeout:
                     raise StopFlightError(f"companion stopped answering at t={self.plant.t:.3f} s")
@@ -317,6 +444,17 @@ class PlantServer:
             self.send_pose()
             self.heartbeat()
             target = start + self.plant.k * self.cfg.step
+            behind = time.monotonic() - target
+            if behind > STALL_REANCHOR:
+                # The plant process itself was stopped (SIGSTOP, a swapped-out machine): the simulated world
+                # pauses with it rather than replaying the lost time at full speed on one stale command.
+                # (A motion-capture or link stall, where the vehicle flies on, is a dropped pose, not this.)
+                start += behind
+                target += behind
+                self.stalls += 1
+                if self.verbose:
+                    print(f"[sitl t={self.plant.t:8.3f}] fell {behind:.3f} s behind real time (the process was "
+                          "stalled): the clock resumes from here", flush=True)
             while not self._stop:
                 remaining = target - time.monotonic()
                 if remaining <= 0:
@@ -332,10 +470,13 @@ class PlantServer:
         try:
             if self.verbose:
                 mode = "lockstep" if self.lockstep else "real time"
+                signed = "signed" if self.endpoint.signing_key is not None else "unsigned"
                 print(f"[sitl] {self.cfg.profile} profile, {mode}, listening on "
-                      f"{self.endpoint.address[0]}:{self.endpoint.address[1]}, "
+                      f"{self.endpoint.address[0]}:{self.endpoint.address[1]} ({signed} MAVLink 2), "
                       f"{self.cfg.duration:g} s, seed {self.cfg.seed}", flush=True)
             (self.run_lockstep if self.lockstep else self.run_realtime)()
+            if not self._stop:
+                self.flight_over()
         except StopFlightError as exc:
             print(f"[sitl] stopped: {exc}", flush=True)
             rc = 3
@@ -345,7 +486,8 @@ class PlantServer:
             self.log.close()
             self.endpoint.close()
         if self.verbose:
+            companion = "none" if self.gate.companion is None else f"{self.gate.companion[0]}:{self.gate.companion[1]}"
             print(f"[sitl] {self.steps} steps to t={self.plant.t:.3f} s; truth log {self.log.path} "
-                  f"({self.log.rows_written} rows); wire: {self.endpoint.counters.summary()} "
-                  f"stale_answers={self.stale}", flush=True)
+                  f"({self.log.rows_written} rows); companion {companion}; wire: {self.endpoint.counters.summary()} "
+                  f"stale_answers={self.stale} stalls={self.stalls}", flush=True)
         return rc

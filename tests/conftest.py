@@ -47,10 +47,13 @@ def children() -> Iterator[list[Child]]:
 
 
 @pytest.fixture
-def plant(children) -> Callable[..., tuple[Child, int]]:
-    """Start ``qfc sitl ARGS --port 0``; returns (child, port). Stopped at teardown."""
+def plant(children, tmp_path) -> Callable[..., tuple[Child, int]]:
+    """Start ``qfc sitl ARGS --port 0``; returns (child, port). Stopped at teardown. Its truth log goes under
+    the test's tmp_path unless ARGS name one (never into the repository's runs/)."""
 
     def start(*args: str) -> tuple[Child, int]:
+        if "--log" not in args:
+            args = (*args, "--log", str(tmp_path / f"plant-{len(children)}-truth.csv"))
         child, port = start_plant(list(args), echo=False)
         children.append(child)
         return child, port

@@ -85,6 +85,12 @@ def test_demo_exits_0_prints_the_table_and_leaves_no_child(tmp_path):
     assert "steps/s" in result.stdout
     assert (tmp_path / "demo" / "truth.csv").stat().st_size > 0
     assert pids_with_argument(str(scenario)) == []
+    # Both processes ran with the demo's own signing key: nothing else on the machine could fly the vehicle.
+    key = tmp_path / "demo" / "mavlink.key"
+    assert key.stat().st_mode & 0o777 == 0o600 and len(key.read_text().strip()) == 64
+    assert "(signed MAVLink 2)" in result.stdout and "unauthenticated" not in result.stdout + result.stderr
+    fly_wire = [ln for ln in result.stdout.splitlines() if "[fly] wire:" in ln]
+    assert fly_wire and " unsigned=0 " in fly_wire[-1] and " bad_signature=0 " in fly_wire[-1], fly_wire
 
 
 @pytest.mark.parametrize("how", ["sigint", "ctrl-c", "sigterm"])

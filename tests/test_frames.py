@@ -111,12 +111,16 @@ def test_actuator_round_trip_through_mavlink_bytes():
     cmd = wire.decode_actuators(msg)
     assert cmd is not None and cmd.time_usec == 123456 and cmd.armed and cmd.lockstep
     np.testing.assert_allclose(cmd.thrust_fraction, fraction, rtol=1e-7)
-    msg = wire.actuator_message(5, np.array([1.5, -0.2, 0.5, 0.5]), False, False)
+    msg = wire.actuator_message(5, np.array([0.0, 1.0, 0.5, 0.5]), False, False)
     cmd = wire.decode_actuators(wire_bytes_round_trip(msg)[1])
     assert not cmd.armed and not cmd.lockstep
-    np.testing.assert_allclose(cmd.thrust_fraction, [1.0, 0.0, 0.5, 0.5])  # clipped to [0, 1]
-    msg.controls = [np.nan] + [0.0] * 15
-    assert wire.decode_actuators(wire_bytes_round_trip(msg)[1]) is None
+    np.testing.assert_allclose(cmd.thrust_fraction, [0.0, 1.0, 0.5, 0.5])
+    # Outside [0, 1]: refused, not clipped (a plant must not fly a command it cannot trust).
+    for controls, reason in (([1.5, 0.5, 0.5, 0.5], "out_of_range"), ([0.5, -0.2, 0.5, 0.5], "out_of_range"),
+                             ([np.nan, 0.0, 0.0, 0.0], "nonfinite")):
+        msg.controls = controls + [0.0] * 12
+        parsed = wire_bytes_round_trip(msg)[1]
+        assert wire.decode_actuators(parsed) is None and wire.actuator_refusal(parsed) == reason
 
 
 @pytest.mark.parametrize("direction", [1.0, -1.0])

@@ -131,3 +131,43 @@ def test_alarm_and_detection_give_statustext(client_factory):
         assert crit[0].severity == mavutil.mavlink.MAV_SEVERITY_CRITICAL
     finally:
         view.close()
+
+
+GCS_MODE_NAMES = [("disarmed", "OFFBOARD"), ("nominal", "OFFBOARD"), ("accommodating", "OFFBOARD"),
+                  ("rotor_failure", "OFFBOARD"), ("emergency_landing", "LAND"), ("landed", "LAND"),
+                  ("failsafe_hold", "LOITER"), ("failsafe_land", "LAND")]
+
+
+@pytest.mark.parametrize("mode, shown", GCS_MODE_NAMES)
+def test_a_stock_mavproxy_names_each_qfc_mode(mode, shown):
+    """MAVProxy names the mode with pymavlink's mode_string_v10: PX4's main/sub modes, never ArduCopter's table
+    (where qfc's old custom_mode 1 read as ACRO)."""
+    from qfc.gcs import heartbeat_message
+
+    for armed in (False, True):
+        hb = heartbeat_message(mode, armed, alarm=False)
+        assert mavutil.mode_string_v10(hb) == shown
+        assert bool(hb.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED) == armed
+
+
+def test_every_qfc_mode_has_a_ground_station_mode():
+    from qfc.gcs import GCS_MODES
+    from qfc.supervisor.modes import MODE_NUMBERS, MODES
+
+    assert set(MODES) | {"disarmed"} | set(MODE_NUMBERS) <= set(GCS_MODES) == {m for m, _ in GCS_MODE_NAMES}
+
+
+def test_the_gcs_views_nominal_flight_is_not_read_as_acro(client_factory):
+    records = []
+    _, stack = simulate("hover", duration=0.1, on_tick=lambda rec, plant: records.append(rec))
+    view = GcsView(stack, 0, rate_hz=50.0)
+    try:
+        gcs = client_factory(view.address[1])
+        assert gcs.until(lambda m: m.get_type() == "HEARTBEAT", 5)
+        view(records[-1])  # a tick: the mode is the supervisor's, nominal
+        gcs.pump(2.5)
+        beats = [m for m in gcs.of("HEARTBEAT") if m.get_srcSystem() == 1]
+        assert len(beats) >= 2 and all(m.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4 for m in beats)
+        assert {mavutil.mode_string_v10(m) for m in beats} == {"OFFBOARD"}  # disarmed, then nominal
+    finally:
+        view.close()

@@ -108,8 +108,15 @@ def test_out_of_range_injections_are_refused_with_a_reason(plant, mav_peer, caps
     assert rc == 1 and "PARAM LOE2_END = 3: REFUSED" in out and "plant says: LOE2_END refused" in out, out
     assert "LOE2_VAL" not in out  # nothing committed after a refusal
     assert read_param(gcs, "LOE2_END") == -1.0
-    rc, out = inject(capsys, "loe", "--rotor", "3", "--value", "0.2", "--at", "-2", "--plant", address)
-    assert rc == 1 and "PARAM LOE3_AT = -2: REFUSED" in out, out
+    # A negative start time: `qfc inject` refuses it itself now (one line naming --at, exit 2); the plant, asked
+    # directly, refuses it too.
+    with pytest.raises(SystemExit) as exc:
+        inject(capsys, "loe", "--rotor", "3", "--value", "0.2", "--at", "-2", "--plant", address)
+    assert exc.value.code == 2 and "argument --at" in capsys.readouterr().err
+    gcs.send(mavlink2.MAVLink_param_set_message(wire.PLANT_SYSID, wire.PLANT_COMPID, b"LOE3_AT", -2.0,
+                                                mavlink2.MAV_PARAM_TYPE_REAL32))
+    msg, _ = gcs.recv(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "LOE3_AT", timeout=5)
+    assert msg.param_value == 0.0
 
     # PARAM_SET of a value that is not finite, straight from a ground station.
     gcs.send(mavlink2.MAVLink_param_set_message(wire.PLANT_SYSID, wire.PLANT_COMPID, b"LOE4", float("nan"),

@@ -9,15 +9,19 @@ Messages on the wire (SPEC section 8):
 - HEARTBEAT both ways; COMMAND_LONG / COMMAND_ACK, PARAM_SET / PARAM_VALUE, STATUSTEXT for faults.
 
 Every datagram is parsed on its own (a truncated one cannot poison the next). Whatever is malformed,
-from an unexpected sender, or carries NaN/inf is dropped and counted in :class:`WireCounters`.
+from an unexpected sender or address, unsigned or wrongly signed or replayed (on an endpoint with a signing
+key, qfc.wire.signing), or carries NaN/inf is dropped and counted in :class:`WireCounters`; a dropped datagram
+changes nothing.
 """
 
 from __future__ import annotations
 
+import errno
 import math
 import os
 import select
 import socket
+import struct
 from collections import Counter
 from dataclasses import dataclass
 
@@ -27,6 +31,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from qfc.wire import frames  # noqa: E402
+from qfc.wire import signing as link_signing  # noqa: E402
 
 PLANT_SYSID = 1
 PLANT_COMPID = mavlink2.MAV_COMP_ID_AUTOPILOT1
@@ -70,15 +75,26 @@ class ActuatorCommand:
 
 
 class WireCounters(Counter):
-    """Counts of what arrived and what was dropped, by reason."""
+    """Counts of what arrived and what was dropped, by reason (one :class:`Endpoint`'s, plus what the process
+    that owns it refused after decoding).
 
-    DROP_REASONS = ("malformed", "unexpected_sender", "nonfinite", "time_backwards", "out_of_range")
+    malformed: not MAVLink, truncated, bad CRC; unexpected_sender: a message type from a system id other than
+    the one it is accepted from; unexpected_address: a datagram not from the peer an endpoint talks only to;
+    unbound_sender: a command from anyone but the plant's bound companion; unsigned, bad_signature, replayed:
+    refused by signing; nonfinite, out_of_range, future, time_backwards: refused values and time stamps.
+    """
+
+    DROP_REASONS = ("malformed", "unexpected_sender", "unexpected_address", "unbound_sender", "unsigned",
+                    "bad_signature", "replayed", "nonfinite", "out_of_range", "future", "time_backwards")
 
     def dropped(self) -> int:
         return sum(self[k] for k in self.DROP_REASONS)
 
     def summary(self) -> str:
-        parts = [f"{k}={self[k]}" for k in ("received", *self.DROP_REASONS)]
+        """``received=N`` and every drop reason, then any other counter that is not zero."""
+        listed = ("received", *self.DROP_REASONS)
+        parts = [f"{k}={self[k]}" for k in listed]
+        parts += [f"{k}={v}" for k, v in sorted(self.items()) if k not in listed and v]
         return " ".join(parts)
 
 
@@ -118,17 +134,50 @@ def actuator_message(
     )
 
 
-def decode_actuators(msg: mavlink2.MAVLink_message) -> ActuatorCommand | None:
-    """Per-rotor fractions from HIL_ACTUATOR_CONTROLS, or None if any is NaN/inf."""
+def actuator_refusal(msg: mavlink2.MAVLink_message) -> str | None:
+    """Why HIL_ACTUATOR_CONTROLS cannot be flown: "nonfinite" (a NaN/inf control) or "out_of_range" (a
+    control outside [0, 1]: refused, never clipped); None if it can."""
     controls = list(msg.controls[:4])
     if not _finite(controls):
+        return "nonfinite"
+    if not all(0.0 <= v <= 1.0 for v in controls):
+        return "out_of_range"
+    return None
+
+
+def decode_actuators(msg: mavlink2.MAVLink_message) -> ActuatorCommand | None:
+    """Per-rotor fractions from HIL_ACTUATOR_CONTROLS, or None if any is NaN/inf or outside [0, 1]
+    (:func:`actuator_refusal` says which)."""
+    if actuator_refusal(msg) is not None:
         return None
     return ActuatorCommand(
         int(msg.time_usec),
-        np.clip(np.array(controls, dtype=float), 0.0, 1.0),
+        np.array(msg.controls[:4], dtype=float),
         bool(msg.mode & ARMED_FLAG),
         bool(msg.flags & LOCKSTEP_FLAG),
     )
+
+
+def is_hello(cmd: ActuatorCommand) -> bool:
+    """A disarmed command that answers no pose: the companion's hello or its final disarm (time_usec =
+    NO_POSE_USEC; a companion from before NO_POSE_USEC sends its hello with time_usec 0)."""
+    return not cmd.armed and cmd.time_usec in (NO_POSE_USEC, 0)
+
+
+class BindError(OSError):
+    """A UDP address that cannot be bound; the message is one line naming the address. ``host_problem``: the
+    host is not an address of this machine or does not resolve (else the port is in use or not allowed)."""
+
+    def __init__(self, address: tuple[str, int], reason: str, host_problem: bool):
+        super().__init__(f"cannot bind UDP {address[0]}:{address[1]}: {reason}")
+        self.address = address
+        self.host_problem = host_problem
+
+
+def resolve(address: tuple[str, int]) -> tuple[str, int]:
+    """``(host, port)`` with the host as a dotted IPv4 address (as ``recvfrom`` reports senders)."""
+    infos = socket.getaddrinfo(address[0], address[1], socket.AF_INET, socket.SOCK_DGRAM)
+    return infos[0][4][0], int(address[1])
 
 
 class Endpoint:
@@ -136,7 +185,10 @@ class Endpoint:
 
     ``expected`` maps a message type (e.g. ``"HIL_ACTUATOR_CONTROLS"``) to the only system id it is
     accepted from; other message types are accepted from anyone. ``peer`` is where :meth:`send` goes by
-    default; with ``learn_peer`` the first accepted message of a type in ``expected`` sets it.
+    default (its owner may set it later); with ``peer_only`` only datagrams from ``peer`` are accepted
+    (others are counted as unexpected_address). With a ``signing`` secret (qfc.wire.signing) every frame
+    sent is signed on ``link_id`` and every frame received must be signed with it: unsigned, wrongly signed
+    and replayed frames are counted by reason and dropped. Without one the link is unauthenticated.
     """
 
     def __init__(
@@ -146,17 +198,32 @@ class Endpoint:
         compid: int,
         peer: tuple[str, int] | None = None,
         expected: dict[str, int] | None = None,
-        learn_peer: bool = False,
+        peer_only: bool = False,
+        signing: bytes | None = None,
+        link_id: int = 0,
     ):
+        if peer_only and peer is None:
+            raise ValueError("peer_only needs a peer")
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(bind)
+        try:
+            self.sock.bind(bind)
+        except (OSError, OverflowError) as exc:
+            self.sock.close()
+            reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+            host_problem = isinstance(exc, socket.gaierror) or getattr(exc, "errno", None) == errno.EADDRNOTAVAIL
+            raise BindError(bind, reason, host_problem) from None
         self.sock.setblocking(False)
         self.address = self.sock.getsockname()
-        self.peer = peer
-        self.learn_peer = learn_peer
+        self.peer = resolve(peer) if peer is not None else None
+        self.peer_only = peer_only
         self.expected = expected or {}
         self.counters = WireCounters()
+        self.signing_key = signing
         self._packer = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self._verifier: link_signing.SignatureVerifier | None = None
+        if signing is not None:
+            self._verifier = link_signing.SignatureVerifier(signing)
+            link_signing.sign_outgoing(self._packer, signing, link_id)
         self._parser = mavlink2.MAVLink(None)
         self._parser.robust_parsing = True
 
@@ -170,12 +237,15 @@ class Endpoint:
         self.close()
 
     def send(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int] | None = None) -> bool:
+        """Pack (and sign) ``msg`` and send it to ``addr`` (default: the peer); False if it did not go."""
         target = addr or self.peer
         if target is None:
             return False
+        if self._verifier is not None:
+            link_signing.refresh_timestamp(self._packer)
         try:
             self.sock.sendto(msg.pack(self._packer), target)
-        except OSError:
+        except (OSError, OverflowError, struct.error):  # no route; a value a MAVLink field cannot hold
             self.counters["send_failed"] += 1
             return False
         return True
@@ -209,18 +279,23 @@ class Endpoint:
                 break
             except OSError:  # e.g. ICMP port unreachable reported on a connected peer
                 continue
+            if self.peer_only and addr != self.peer:
+                self.counters["unexpected_address"] += 1
+                continue
             msgs = self._parse(data)
             if not msgs:
                 self.counters["malformed"] += 1
                 continue
             for msg in msgs:
-                mtype = msg.get_type()
-                want = self.expected.get(mtype)
+                if self._verifier is not None:
+                    refusal = self._verifier.refusal(msg.get_msgbuf())
+                    if refusal is not None:
+                        self.counters[refusal] += 1
+                        continue
+                want = self.expected.get(msg.get_type())
                 if want is not None and msg.get_srcSystem() != want:
                     self.counters["unexpected_sender"] += 1
                     continue
-                if want is not None and self.learn_peer and self.peer != addr:
-                    self.peer = addr
                 self.counters["received"] += 1
                 out.append((msg, addr))
         return out

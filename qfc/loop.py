@@ -2,13 +2,16 @@
 
 :class:`FlightStack` is the per-tick pipeline over N vehicles with no I/O (the real-time process runs it
 with N = 1; a batch runner can run many vehicles through the same code). :class:`Companion` puts it on
-the wire: it receives ATT_POS_MOCAP, converts frames (qfc.wire), ticks the stack and answers with
-HIL_ACTUATOR_CONTROLS, in lockstep or in real time. Telemetry taps the loop through ``taps``: callables
-that receive each :class:`TickRecord` and must not block.
+the wire: it receives ATT_POS_MOCAP, converts frames (qfc.wire), checks each pose (qfc.pose_gate) before
+anything else sees it, ticks the stack and answers with HIL_ACTUATOR_CONTROLS, in lockstep or in real time;
+without accepted poses it coasts and flies the pose-loss failsafe (qfc.failsafe). It exits 0 when the
+plant says the flight is over (or at ``duration``), 2 when no plant ever answered, 3 when it lost the plant.
+Telemetry taps the loop through ``taps``: callables that receive each :class:`TickRecord` and must not block.
 """
 
 from __future__ import annotations
 
+import copy
 import signal
 import sys
 import time
@@ -22,6 +25,7 @@ import numpy as np
 from qfc import registry
 from qfc.actuators import RotorModel
 from qfc.config import ConfigError, Section, load_toml, merge, resolve
+from qfc.failsafe import LAND, LANDED, PoseLossFailsafe
 from qfc.messages import (
     AttitudeReference,
     Diagnosis,
@@ -34,6 +38,7 @@ from qfc.messages import (
     Wrench,
 )
 from qfc.model import QBall2Params, mixer_matrix
+from qfc.pose_gate import PoseGate
 from qfc.supervisor.landing import trajectory_centre
 from qfc.wire import mavlink as wire
 from qfc.wire.frames import YawUnwrapper
@@ -57,6 +62,8 @@ class TickRecord:
 
 MODULE_SECTIONS = ("trajectory", "observer", "position_controller", "attitude_controller", "allocation")
 OPTIONAL_SECTIONS = ("diagnoser", "fault_estimator", "supervisor")
+# Tables the Companion (the wire side) reads: qfc.pose_gate, qfc.failsafe; defaults when absent.
+COMPANION_SECTIONS = ("pose_gate", "failsafe")
 # A lockstep plant sends up to two poses ahead (sitl.server.LOCKSTEP_AHEAD) and, when an answer is lost, sends
 # every unanswered pose again: the companion answers a resend of its last three poses; older ones are dropped as
 # time going backwards.
@@ -79,7 +86,8 @@ class FlightStack:
         self.n = n_vehicles
         self.dt_nominal = dt
         root = Section(config, source)
-        root.check_known(set(MODULE_SECTIONS) | set(OPTIONAL_SECTIONS) | {"loop", "vehicle", "actuators"})
+        root.check_known(set(MODULE_SECTIONS) | set(OPTIONAL_SECTIONS) | set(COMPANION_SECTIONS)
+                         | {"loop", "vehicle", "actuators"})
         self.rotor_model = RotorModel.from_config(root.sub("actuators"), n_vehicles)
         self.trajectory = registry.build("trajectory", root.sub("trajectory"), n_vehicles)
         self.observer = registry.build("observer", root.sub("observer"), params, n_vehicles, dt)
@@ -111,12 +119,27 @@ class FlightStack:
         self.last_t: float | None = None
         self.nonfinite_outputs = 0
         self.saturated_ticks = 0
+        # What the supervisor last acted on (diagnosis, fast estimate); after a pose loss it keeps acting on the
+        # picture of before the loss until sim time fault_picture_until (freeze_fault_picture).
+        self._fault_picture: tuple[Diagnosis | None, FaultEstimate | None] | None = None
+        self.fault_picture_until = -np.inf
+        self._frozen = False
+        self._disturbance = DisturbanceMean(n_vehicles)
+        self._holding = False  # the last tick was the failsafe's
 
-    def step(self, meas: Measurement) -> TickRecord:
-        dt = self.dt_nominal if self.last_t is None else meas.t - self.last_t
+    def _advance(self, t: float) -> float:
+        """The step from the last tick to sim time t (clamped to 1e-5 .. 10 periods); t becomes the last tick."""
+        dt = self.dt_nominal if self.last_t is None else t - self.last_t
         dt = min(max(dt, 1e-5), 10 * self.dt_nominal)
-        self.last_t = meas.t
+        self.last_t = t
+        return dt
+
+    def step(self, meas: Measurement, thrust_scale: float | None = None) -> TickRecord:
+        """One tick on a measurement; ``thrust_scale`` (the failsafe's spin-down) scales the rotor commands."""
+        dt = self._advance(meas.t)
         est = self.observer.step(meas, self.applied, dt)
+        self._holding = False
+        self._disturbance.update(est, dt)
         # The diagnosers see the measurement (and the estimate) and the thrusts the rotors were expected to
         # deliver over the last step if healthy (the rotor model's output for the commands sent).
         expected = self.rotor_model.thrust
@@ -125,9 +148,14 @@ class FlightStack:
         ref = self.trajectory.evaluate(meas.t)
         sup, decision = self.supervisor, None
         if sup is not None:
-            decision = sup.decide(meas, est, diagnosis, fast, ref, dt)
+            if meas.t < self.fault_picture_until and self._fault_picture is not None:
+                seen, seen_fast = self._fault_picture  # the diagnosers are re-converging after a pose loss
+            else:
+                seen, seen_fast = diagnosis, fast
+                self._fault_picture, self._frozen = (diagnosis, fast), False
+            decision = sup.decide(meas, est, seen, seen_fast, ref, dt)
             ref = decision.reference
-            shift = sup.disturbance_shift(meas, est, fast, expected)
+            shift = sup.disturbance_shift(meas, est, seen_fast, expected)
             if shift is not None:
                 self.observer.shift_disturbance(shift)
                 est = self.observer.estimate()
@@ -137,22 +165,129 @@ class FlightStack:
             torque = sup.constrain(torque)  # Algorithm 3 where a rotor has failed
         wrench = Wrench(att.thrust, torque)
         rotors = self.allocation.step(wrench) if sup is None else sup.allocate(self.allocation, wrench, meas.t)
+        if thrust_scale is not None:
+            rotors.thrust *= thrust_scale
+        self._guard(rotors)
+        if sup is not None:
+            sup.monitor(att, est, meas, dt)
+        self._deliver(rotors, sup.loe if decision is not None else None)
+        return TickRecord(meas, ref, est, att, wrench, rotors, diagnosis, fast, decision)
+
+    def coasted_measurement(self, t: float) -> Measurement:
+        """The pose the observer predicts for sim time t, one period on from its estimate: the measurement that
+        leaves its output error at zero, so that stepping on it integrates the observer's own model with the
+        thrusts commanded (no correction, the disturbance estimates held). The explicit-Euler observers (FT-SMO,
+        GSTO) already hold, after a step, their estimate for the next sample: that is the prediction; the
+        implicit discretization holds the estimate at the sample, moved here one step on along its velocities.
+        Never the rejected data: coasting is what the companion flies when the pose gate refuses a pose."""
+        est = self.observer.estimate()
+        position, eta1 = est.xi1.copy(), est.eta1.copy()
+        hosm = getattr(self.observer, "hosm", None)
+        if getattr(hosm, "discretization", "euler") == "implicit":
+            h = self.dt_nominal if self.last_t is None else min(max(t - self.last_t, 0.0), 10 * self.dt_nominal)
+            position += h * est.xi2
+            eta1 += h * est.eta2
+        return Measurement(t, position, eta1)
+
+    def hold_step(self, t: float, law: PoseLossFailsafe) -> TickRecord:
+        """One tick of the pose-loss failsafe (qfc.failsafe) at sim time t, without a pose: the observer coasts
+        (:meth:`coasted_measurement`), the failsafe law gives the attitude reference and thrust, the attitude
+        controller, the supervisor's constraint and allocation (a given-up rotor stays given up) and the rotor
+        model run as in :meth:`step`; the position controller, the diagnosers and the supervisor's decisions
+        wait for poses."""
+        if not self._holding:  # the loss begins: coast on the recent mean of the disturbance estimates
+            self.observer.shift_disturbance(self._disturbance.shift(self.observer.estimate()))
+            self._holding = True
+        meas = self.coasted_measurement(t)
+        dt = self._advance(t)
+        self.freeze_fault_picture(np.inf)
+        est = self.observer.step(meas, self.applied, dt)
+        ref, att = law.references(t, est)
+        torque = self.attitude.step(att, est, meas, dt)
+        sup = self.supervisor
+        if sup is not None:
+            torque = sup.constrain(torque)
+        wrench = Wrench(att.thrust, torque)
+        rotors = self.allocation.step(wrench) if sup is None else sup.allocate(self.allocation, wrench, t)
+        rotors.thrust *= law.thrust_scale(t)
+        self._guard(rotors)
+        self._deliver(rotors, sup.loe if sup is not None else None)
+        return TickRecord(meas, ref, est, att, wrench, rotors)
+
+    def freeze_fault_picture(self, until: float) -> None:
+        """Until sim time ``until`` the supervisor acts on the diagnosis and fast estimate it had last, not on
+        the diagnosers' outputs: after a pose loss (the failsafe flew without them) their filters see the jump
+        from the coasted estimate to the measured pose, and a healthy vehicle looked like a failed rotor."""
+        if self._fault_picture is not None and not self._frozen:
+            self._fault_picture = copy.deepcopy(self._fault_picture)  # the diagnosers may update theirs in place
+        self._frozen = True
+        self.fault_picture_until = until
+
+    def _guard(self, rotors: RotorThrusts) -> None:
+        """Never send NaN: fall back to hover thrust and count it; count saturated ticks."""
         bad = ~np.all(np.isfinite(rotors.thrust), axis=1)
-        if np.any(bad):  # never send NaN: fall back to hover thrust and count it
+        if np.any(bad):
             self.nonfinite_outputs += int(bad.sum())
             rotors.thrust[bad] = self.p.hover_thrust
         self.saturated_ticks += int(rotors.saturated.sum())
-        if sup is not None:
-            sup.monitor(att, est, meas, dt)
-        # What the rotors will deliver over the next step, as the observer's model input: with a supervisor,
-        # what they deliver with the losses it accommodates, (63) and Remark 2 (for the diagnosers the
-        # healthy-rotor expectation above).
+
+    def _deliver(self, rotors: RotorThrusts, loe: np.ndarray | None) -> None:
+        """What the rotors will deliver over the next step, as the observer's model input: with a supervisor,
+        what they deliver with the losses ``loe`` it accommodates, (63) and Remark 2 (for the diagnosers the
+        healthy-rotor expectation of the rotor model)."""
         delivered = self.rotor_model.step(rotors.thrust, self.dt_nominal)
-        if decision is not None:
-            delivered = delivered * (1.0 - sup.loe)
+        if loe is not None:
+            delivered = delivered * (1.0 - loe)
         applied = delivered @ self._MT
         self.applied = Wrench(applied[:, 0], applied[:, 1:4])
-        return TickRecord(meas, ref, est, att, wrench, rotors, diagnosis, fast, decision)
+
+
+class DisturbanceMean:
+    """Running mean (time constant ``tau`` s) of the observer's disturbance estimates (xi3_hat, eta3_hat), (N, 6).
+
+    The sliding-mode observers' disturbance estimates chatter on mocap noise; coasting on the sample of the
+    instant a pose loss begins tilted the hovering vehicle 3.5 deg in 0.5 s and 36 deg in 3 s (lockstep, hover
+    scenario, poses refused from 5 s on), on this mean 3 deg and 21 deg."""
+
+    def __init__(self, n_vehicles: int, tau: float = 0.2):
+        self.tau = tau
+        self.mean = np.zeros((n_vehicles, 6))
+        self.started = False
+
+    def update(self, est: StateEstimate, dt: float) -> None:
+        value = np.concatenate([est.xi3, est.eta3], axis=1)
+        if not self.started:
+            self.mean, self.started = value, True
+            return
+        self.mean += min(1.0, dt / self.tau) * (value - self.mean)
+
+    def shift(self, est: StateEstimate) -> np.ndarray:
+        """What to add to the estimates (observer.shift_disturbance) to put them at the mean."""
+        return self.mean - np.concatenate([est.xi3, est.eta3], axis=1)
+
+
+class Reacquisition:
+    """Bumpless return from the failsafe's coasting to measured poses: the offset between the coasted prediction
+    and the first pose accepted again (cm and degrees after 0.5 s blind) is added to the poses the stack gets and
+    decays linearly to zero over ``duration`` s, so that the observer and the controllers see the measured
+    motion at once but no step (a step kicks the sliding-mode observer's rates and disturbance estimates).
+    Measured, real time, 0.5 s pose dropout, four flights each on a loaded 2-core machine: largest error after
+    it 0.11-0.36 m with the step, 0.04-0.16 m with 0.3 s (a second, busier set: 0.10-2.3 m and 0.12-0.90 m);
+    in lockstep the two are within 3 mm of each other."""
+
+    def __init__(self, predicted: Measurement, measured: Measurement, duration: float):
+        self.t0 = measured.t
+        self.duration = duration
+        self.position = predicted.position - measured.position
+        self.eta1 = predicted.eta1 - measured.eta1
+        self.eta1[:, 2] = np.remainder(self.eta1[:, 2] + np.pi, 2 * np.pi) - np.pi  # yaw unwrapped across the gap
+
+    def blend(self, meas: Measurement) -> Measurement:
+        left = 0.0 if self.duration <= 0 else min(max(1.0 - (meas.t - self.t0) / self.duration, 0.0), 1.0)
+        return Measurement(meas.t, meas.position + left * self.position, meas.eta1 + left * self.eta1)
+
+    def done(self, t: float) -> bool:
+        return t - self.t0 >= self.duration
 
 
 class LoopStats:
@@ -218,6 +353,18 @@ class Companion:
         self._events_logged = 0  # supervisor transitions printed so far
         self._stop = False
         self.last_heartbeat = 0.0
+        root = Section(stack.config, stack.source)
+        # Every pose passes the plausibility gate before anything else sees it; without accepted poses the
+        # failsafe flies (qfc.pose_gate, qfc.failsafe; the [pose_gate] and [failsafe] tables).
+        self.gate = PoseGate.from_config(root.sub("pose_gate"), stack.dt_nominal, lockstep)
+        landing = getattr(stack.supervisor, "landing", None)  # the floor the supervisor lands on, if it has one
+        self.failsafe = PoseLossFailsafe.from_config(root.sub("failsafe"), stack.p,
+                                                     landing.s.floor if landing is not None else 0.0)
+        self.coasted = 0  # lockstep: rejected poses answered from a coasted measurement
+        self._failsafe_logged = 0  # failsafe transitions printed so far
+        self._last_hold_tick = -np.inf  # perf_counter time of the last real-time failsafe tick
+        self.flight_over = False  # the plant said so (HEARTBEAT system_status FLIGHT_OVER_STATUS)
+        self._reacquire: Reacquisition | None = None  # poses back after the failsafe: the offset decaying
 
     def heartbeat(self) -> None:
         now = time.monotonic()
@@ -228,46 +375,140 @@ class Companion:
                 wire.ARMED_FLAG if self.armed else 0, 0, mavlink2.MAV_STATE_ACTIVE, 3))
 
     def hello(self) -> None:
-        """Tell the plant where we are (disarmed, zero thrust) until the first pose arrives."""
-        self.endpoint.send(wire.actuator_message(0, np.zeros(4), False, self.lockstep))
+        """Tell the plant where we are (disarmed, zero thrust, time_usec NO_POSE_USEC: it answers no pose) until
+        the first pose is accepted."""
+        self.endpoint.send(wire.actuator_message(wire.NO_POSE_USEC, np.zeros(4), False, self.lockstep))
 
-    def tick(self, msg: mavlink2.MAVLink_message, received: float) -> None:
+    def tick(self, msg: mavlink2.MAVLink_message, received: float) -> bool:
+        """Answer one ATT_POS_MOCAP received at perf_counter time ``received``; True if the pose gate accepted it.
+
+        A rejected pose changes nothing (clock, yaw unwrapper, observer); in lockstep, where the plant waits for
+        an answer to every pose, one with a plausible time stamp is still answered, from a coasted measurement
+        (FlightStack.coasted_measurement) or, once the loss is the failsafe's, from the failsafe law."""
         pose = wire.decode_pose(msg)
         if pose is None:
             self.endpoint.counters["nonfinite"] += 1
-            return
+            return False
         if self.last_time_usec is not None and pose.time_usec <= self.last_time_usec:
             if pose.time_usec in self.recent_answers:
                 self.endpoint.send(self.recent_answers[pose.time_usec])  # the plant resent: our answer was lost
             else:
                 self.endpoint.counters["time_backwards"] += 1
-            return
+            return False
+        reason = self.gate.check(pose, received)
+        if reason is not None:
+            self.gate.reject(reason)
+            self.endpoint.counters["nonfinite" if reason == "nonfinite" else "out_of_range"] += 1
+            self.endpoint.counters["gate_" + reason] += 1
+            if self.lockstep and self.gate.last is not None and reason != "time_ahead":
+                self._coast(pose.time_usec, received)
+            return False
+        lost_for = self._lost_for(pose.time_usec, received)
+        self.gate.accept(pose, received)  # when it arrived, for the real-time checks
         if self.last_sent is not None:
             received = max(received, self.last_sent)  # a pose queued behind the previous tick starts now
         self.last_time_usec = pose.time_usec
         eta1 = pose.eta1[None, :].copy()
         eta1[:, 2] = self.unwrap.step(eta1[:, 2])
         meas = Measurement(pose.time_usec * 1e-6, pose.position[None, :], eta1)
-        record = self.stack.step(meas)
+        fs = self.failsafe
+        if fs.active:
+            left = fs.recovered(meas.t, lost_for, self._flown_mode())
+            if left is not None:
+                self.stack.freeze_fault_picture(meas.t + fs.s.settle_time)
+                self._reacquire = Reacquisition(self.stack.coasted_measurement(meas.t), meas, fs.s.reacquire_time)
+            if left == LAND and self.stack.supervisor is not None:
+                self.stack.supervisor.request_land(f"failsafe: poses back after {lost_for:.3f} s while landing")
+        elif lost_for >= fs.s.hold_after and not self.lockstep:
+            # A gap nobody flew (this process was stopped): the diagnosers see the jump as well.
+            self.stack.freeze_fault_picture(meas.t + fs.s.settle_time)
+        if self._reacquire is not None:
+            meas = self._reacquire.blend(meas)
+            if self._reacquire.done(meas.t):
+                self._reacquire = None
+        record = self.stack.step(meas, fs.thrust_scale(meas.t) if fs.mode == LANDED else None)
         self.armed = True
+        self._answer(record, pose.time_usec, received)
+        return True
+
+    def _lost_for(self, time_usec: int, received: float) -> float:
+        """How long no pose has been accepted: sim time in lockstep (the plant's clock), wall time in real time."""
+        last = self.gate.last
+        if last is None:
+            return 0.0
+        return (time_usec - last.time_usec) * 1e-6 if self.lockstep else received - last.received
+
+    def _flown_mode(self) -> str:
+        sup = self.stack.supervisor
+        return sup.mode if sup is not None else "nominal"
+
+    def _coast(self, time_usec: int, received: float) -> None:
+        """Lockstep: answer the plant's pose ``time_usec``, which the gate refused, without its data."""
+        t = time_usec * 1e-6
+        fs = self.failsafe
+        lost_for = self._lost_for(time_usec, received)
+        if fs.due(lost_for):
+            fs.lost(lost_for, t, self.stack.observer.estimate())
+            record = self.stack.hold_step(t, fs)
+            fs.ticks += 1
+        else:
+            record = self.stack.step(self.stack.coasted_measurement(t))
+        self.coasted += 1
+        self.gate.answered(time_usec)
+        self.last_time_usec = time_usec
+        self._answer(record, time_usec, received)
+
+    def failsafe_tick(self, now: float) -> bool:
+        """Real time: fly the failsafe law once if no pose has been accepted for its ``hold_after`` and a loop
+        period has passed since its last tick (``now``: perf_counter); True if it did. The command echoes the
+        last accepted pose's stamp (the plant applies commands in stamp order)."""
+        last = self.gate.last
+        if self.lockstep or last is None:
+            return False
+        lost_for = now - last.received
+        fs = self.failsafe
+        if not fs.due(lost_for) or now - self._last_hold_tick < self.stack.dt_nominal:
+            return False
+        self._last_hold_tick = now
+        t = last.time_usec * 1e-6 + lost_for
+        fs.lost(lost_for, t, self.stack.observer.estimate())
+        record = self.stack.hold_step(t, fs)
+        fs.ticks += 1
+        self._answer(record, last.time_usec, now, from_pose=False)
+        return True
+
+    def _answer(self, record: TickRecord, time_usec: int, received: float, from_pose: bool = True) -> None:
+        """Send the thrusts of ``record`` as the answer to pose ``time_usec``; taps, loop statistics, log."""
         fraction = np.minimum(np.maximum(record.rotors.thrust[0] / self.stack.p.T_max, 0.0), 1.0)
-        answer = wire.actuator_message(pose.time_usec, fraction, True, self.lockstep)
-        self.recent_answers[pose.time_usec] = answer
-        if len(self.recent_answers) > RESEND_WINDOW:
-            del self.recent_answers[next(iter(self.recent_answers))]
-        if self.last_sent is not None:
-            self.stats.waits.append(received - self.last_sent)
+        answer = wire.actuator_message(time_usec, fraction, True, self.lockstep)
+        if from_pose:
+            self.recent_answers[time_usec] = answer
+            if len(self.recent_answers) > RESEND_WINDOW:
+                del self.recent_answers[next(iter(self.recent_answers))]
+            if self.last_sent is not None:
+                self.stats.waits.append(received - self.last_sent)
         self.endpoint.send(answer)
         self.last_sent = time.perf_counter()
-        self.stats.record(self.last_sent - received)
+        if from_pose:
+            self.stats.record(self.last_sent - received)
         for tap in self.taps:
             tap(record)
+        self._log_events()
+
+    def _log_events(self) -> None:
+        """Print the supervisor's and the failsafe's new transitions (``[fly t=...] mode X: reason``)."""
         sup = self.stack.supervisor
         if sup is not None and len(sup.events) > self._events_logged:
             for t, _, mode, reason in sup.events[self._events_logged:]:
                 if self.verbose:
                     print(f"[fly t={t:8.3f}] mode {mode}: {reason}", flush=True)
             self._events_logged = len(sup.events)
+        events = self.failsafe.events
+        if len(events) > self._failsafe_logged:
+            for t, mode, reason in events[self._failsafe_logged:]:
+                if self.verbose:
+                    print(f"[fly t={t:8.3f}] mode {mode}: {reason}", flush=True)
+            self._failsafe_logged = len(events)
 
     def run(self) -> int:
         def on_signal(signum, frame):
@@ -275,53 +516,89 @@ class Companion:
 
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         rc = 0
-        last_pose_wall = time.monotonic()
-        started = False
+        started_wall = time.perf_counter()
         try:
             if self.verbose:
                 mods = ", ".join(f"{k}={v}" for k, v in self.stack.modules.items())
                 print(f"[fly] {'lockstep' if self.lockstep else 'real time'} with plant at "
                       f"{self.endpoint.peer[0]}:{self.endpoint.peer[1]}; {mods}", flush=True)
             while not self._stop:
-                if not started:
+                if not self.armed:
                     self.hello()
-                msgs = self.endpoint.poll(0.05 if not started else 0.5)
+                msgs = self.endpoint.poll(self._poll_timeout())
                 self.heartbeat()
-                if self.message_taps:
-                    for m, _ in msgs:
-                        if m.get_type() != "ATT_POS_MOCAP":
-                            for message_tap in self.message_taps:
-                                message_tap(m)
+                for m, addr in msgs:
+                    if m.get_type() == "ATT_POS_MOCAP":
+                        continue
+                    if m.get_type() == "HEARTBEAT" and self._from_plant(m, addr) and \
+                            m.system_status == wire.FLIGHT_OVER_STATUS:
+                        self.flight_over = True
+                    for message_tap in self.message_taps:
+                        message_tap(m)
                 poses = [(m, time.perf_counter()) for m, _ in msgs if m.get_type() == "ATT_POS_MOCAP"]
-                if poses:
-                    started = True
-                    last_pose_wall = time.monotonic()
-                    if not self.lockstep and len(poses) > 1:
-                        self.stats.skipped_poses += len(poses) - 1
-                        self.stats.missed += len(poses) - 1
-                        poses = poses[-1:]
+                if self.lockstep:
                     for m, received in poses:
                         self.tick(m, received)
-                elif time.monotonic() - last_pose_wall > self.idle_timeout:
-                    if started:
-                        if self.verbose:
-                            print(f"[fly] no pose for {self.idle_timeout:g} s: the plant has stopped", flush=True)
+                elif poses:
+                    # Real time: only the newest pose the gate accepts is flown; the older ones are skipped.
+                    for i in range(len(poses) - 1, -1, -1):
+                        if self.tick(*poses[i]):
+                            self.stats.skipped_poses += i
+                            self.stats.missed += i
+                            break
+                now = time.perf_counter()
+                if not self.lockstep:
+                    self.failsafe_tick(now)
+                if self.flight_over:
+                    if self.verbose:
+                        print("[fly] the plant says the flight is over", flush=True)
+                    break
+                last = self.gate.last
+                if now - (last.received if last is not None else started_wall) > self.idle_timeout:
+                    peer = f"{self.endpoint.peer[0]}:{self.endpoint.peer[1]}"
+                    if last is not None:
+                        print(f"[fly] lost the plant at {peer}: no pose accepted for {self.idle_timeout:g} s "
+                              f"(last at t={last.time_usec * 1e-6:.3f} s) and no end-of-flight HEARTBEAT",
+                              flush=True)
+                        rc = 3
                     else:
-                        print(f"[fly] no pose from the plant at {self.endpoint.peer[0]}:{self.endpoint.peer[1]} "
-                              f"within {self.idle_timeout:g} s; is `qfc sitl` running?", flush=True)
+                        print(f"[fly] no pose from the plant at {peer} within {self.idle_timeout:g} s; "
+                              f"is `qfc sitl` running?", flush=True)
                         rc = 2
                     break
-                if self.duration is not None and self.stack.last_t is not None and \
-                        self.stack.last_t >= self.duration - 1.5 * self.stack.dt_nominal:
+                if self.duration is not None and self.last_time_usec is not None and \
+                        self.last_time_usec * 1e-6 >= self.duration - 1.5 * self.stack.dt_nominal:
                     break
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
-            # Disarm on the way out so that a real-time plant does not keep the last thrust.
-            self.endpoint.send(wire.actuator_message(self.last_time_usec or 0, np.zeros(4), False, self.lockstep))
+            # Disarm on the way out so that a real-time plant does not keep the last thrust; it answers no pose.
+            self.endpoint.send(wire.actuator_message(wire.NO_POSE_USEC, np.zeros(4), False, self.lockstep))
             self.endpoint.close()
         if self.verbose:
             print(f"[fly] {self.stats.summary()} saturated_ticks={self.stack.saturated_ticks} "
                   f"nonfinite_outputs={self.stack.nonfinite_outputs}", flush=True)
             print(f"[fly] wire: {self.endpoint.counters.summary()}", flush=True)
+            fs = self.failsafe
+            print(f"[fly] pose gate: {self.gate.summary()} coasted={self.coasted}; failsafe: "
+                  f"activations={fs.activations} ticks={fs.ticks} longest_loss_s={fs.longest_loss:.3f} "
+                  f"mode={fs.mode or 'none'}", flush=True)
         return rc
+
+    def _poll_timeout(self) -> float:
+        """How long the loop may wait for datagrams: until the next failsafe tick is due in real time."""
+        if not self.armed:
+            return 0.05
+        last = self.gate.last
+        if self.lockstep or last is None:
+            return 0.5
+        if self.failsafe.active:
+            due = self._last_hold_tick + self.stack.dt_nominal
+        else:
+            due = last.received + self.failsafe.s.hold_after
+        return min(0.5, max(0.0, due - time.perf_counter()))
+
+    def _from_plant(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> bool:
+        """The message comes from the plant: its system and component id, from the plant's port."""
+        return (msg.get_srcSystem() == wire.PLANT_SYSID and msg.get_srcComponent() == wire.PLANT_COMPID
+                and addr[1] == self.endpoint.peer[1])

@@ -22,7 +22,7 @@ from qfc.config import ConfigError, Section, load_toml, merge, resolve
 PLANT_TABLES = ("plant", "mocap", "disturbances", "gusts", "faults")
 COMPANION_TABLES = (
     "vehicle", "trajectory", "observer", "position_controller", "attitude_controller", "allocation", "actuators",
-    "diagnoser", "fault_estimator", "supervisor",
+    "diagnoser", "fault_estimator", "supervisor", "pose_gate", "failsafe",
 )
 
 

@@ -27,8 +27,9 @@ from qfc.diagnosers.reduced_ftsmo import CHANNELS
 # Settings that change the residuals or the test function: a bounds file is valid only for the same values.
 SETTINGS = ("delta", "recursive_coefficients", "discretization", "window", "start_time")
 # Companion tables that do not change the residuals of fault-free flight (the diagnoser's own settings are
-# checked by SETTINGS; the supervisor acts on faults only).
-COMPANION_IGNORED = ("diagnoser", "loop", "supervisor")
+# checked by SETTINGS; the supervisor acts on faults only; the pose gate and the failsafe act only on refused or
+# missing poses).
+COMPANION_IGNORED = ("diagnoser", "loop", "supervisor", "pose_gate", "failsafe")
 
 
 def flatten(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -6,7 +6,8 @@
     emergency_landing  the spiral-in landing of Case 3 (5.4.3), automatic or commanded
     landed             touchdown detected, rotors spun down
 
-"disarmed" is the companion's own state before it answers its first pose.
+"disarmed" is the companion's own state before it answers its first pose; "failsafe_hold" and "failsafe_land"
+are its pose-loss failsafe's (qfc.failsafe), which also ends in "landed".
 """
 
 from __future__ import annotations
@@ -16,4 +17,4 @@ NOMINAL, ACCOMMODATING, ROTOR_FAILURE, EMERGENCY_LANDING, LANDED = range(len(MOD
 
 # HEARTBEAT custom_mode of each mode (unknown modes are sent as 255).
 MODE_NUMBERS = {"disarmed": 0, "nominal": 1, "accommodating": 3, "rotor_failure": 4, "emergency_landing": 5,
-                "landed": 6}
+                "landed": 6, "failsafe_hold": 7, "failsafe_land": 8}

@@ -1,0 +1,182 @@
+"""Process and link faults of a real-time flight, for tests/test_failsafe.py and tools/failsafe_check.py.
+
+A real-time hover of the real plant (`qfc sitl --realtime`) and companion (`qfc fly --realtime`) on loopback;
+faults: a stall of either process (SIGSTOP, then SIGCONT), kill -9 of the plant, and a pose dropout with both
+processes running (:class:`PoseRelay` between them drops the plant's ATT_POS_MOCAP for a while). Numbers come
+from the plant's ground-truth log and the companion's output.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import select
+import signal
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from qfc.procs import Child, start_plant
+from sitl.truthlog import read_truth
+
+LOOPBACK = "127.0.0.1"
+HOVER = np.array([0.0, 0.0, 0.7])  # the hover scenario's reference (configs/scenarios/hover.toml)
+ATT_POS_MOCAP_ID = 138
+MODE_LINE = re.compile(r"\[fly t=\s*([\d.]+)\] mode (\S+): (.*)")
+
+
+def message_id(datagram: bytes) -> int | None:
+    """The message id of a MAVLink 2 frame (None for anything else)."""
+    if len(datagram) >= 10 and datagram[0] == 0xFD:
+        return datagram[7] | datagram[8] << 8 | datagram[9] << 16
+    return None
+
+
+class PoseRelay:
+    """A UDP relay on loopback between a companion (which names ``port`` as its plant) and the plant at
+    ``plant_port``: every datagram passes unchanged, except the plant's poses while :meth:`drop_poses` says so."""
+
+    def __init__(self, plant_port: int):
+        self.front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.front.bind((LOOPBACK, 0))
+        self.port = self.front.getsockname()[1]
+        self.back = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.back.bind((LOOPBACK, 0))
+        self.plant = (LOOPBACK, plant_port)
+        self.companion: tuple[str, int] | None = None
+        self.drop_until = -np.inf
+        self.dropped = 0
+        self.dropping_since: float | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name="pose-relay")
+        self._thread.start()
+
+    def drop_poses(self, seconds: float) -> None:
+        """Drop the plant's poses for the next ``seconds`` s (wall time)."""
+        self.dropping_since = time.monotonic()
+        self.drop_until = self.dropping_since + seconds
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self.front, self.back], [], [], 0.05)
+            for sock in ready:
+                try:
+                    data, addr = sock.recvfrom(4096)
+                except OSError:
+                    continue
+                if sock is self.front:
+                    self.companion = addr
+                    self.back.sendto(data, self.plant)
+                elif self.companion is not None:
+                    if message_id(data) == ATT_POS_MOCAP_ID and time.monotonic() < self.drop_until:
+                        self.dropped += 1
+                        continue
+                    self.front.sendto(data, self.companion)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.front.close()
+        self.back.close()
+
+
+def stall(child: Child, seconds: float) -> None:
+    """Stop ``child`` (SIGSTOP) for ``seconds`` s of wall time, then let it go on (SIGCONT)."""
+    os.kill(child.proc.pid, signal.SIGSTOP)
+    try:
+        time.sleep(seconds)
+    finally:
+        os.kill(child.proc.pid, signal.SIGCONT)
+
+
+@dataclass
+class RealtimeHover:
+    """A real-time hover flight of the two processes, optionally through a :class:`PoseRelay`."""
+
+    plant: Child
+    fly: Child
+    log: Path
+    started: float  # monotonic time the plant started its clock (its "listening" line)
+    relay: PoseRelay | None = None
+    children: list[Child] = field(default_factory=list)
+
+    def sim_time(self) -> float:
+        """About the plant's sim time now (it steps on the wall clock from its start)."""
+        return time.monotonic() - self.started
+
+    def wait_until(self, t: float) -> None:
+        """Sleep until the plant's sim time is about ``t``."""
+        time.sleep(max(0.0, t - self.sim_time()))
+
+    def finish(self, timeout: float = 60.0) -> tuple[int, int]:
+        """Wait for both processes to end; their exit codes (plant, companion)."""
+        return self.plant.wait(timeout), self.fly.wait(timeout)
+
+    def stop(self) -> None:
+        for child in (self.fly, self.plant):
+            child.stop()
+        if self.relay is not None:
+            self.relay.close()
+
+
+def start_realtime_hover(log: Path, duration: float, relay: bool = False, fly_args: tuple[str, ...] = (),
+                         echo: bool = False, scenario: str = "hover") -> RealtimeHover:
+    """Start the plant and the companion of a real-time hover of ``duration`` s (``stop()`` them in any case);
+    ``scenario``: the hover scenario or one based on it."""
+    common = ["--realtime", "--scenario", scenario, "--duration", str(duration)]
+    plant, port = start_plant([*common, "--log", str(log)], echo=echo)
+    started = time.monotonic()
+    the_relay = None
+    try:
+        the_relay = PoseRelay(port) if relay else None
+        target = the_relay.port if the_relay is not None else port
+        fly = Child(["fly", *common, "--plant", f"{LOOPBACK}:{target}", *fly_args], "[fly] " if echo else "", echo)
+    except BaseException:
+        plant.stop()
+        if the_relay is not None:
+            the_relay.close()
+        raise
+    return RealtimeHover(plant, fly, log, started, the_relay)
+
+
+def mode_lines(fly: Child) -> list[tuple[float, str, str]]:
+    """The companion's ``[fly t=...] mode X: reason`` lines as (t, mode, reason)."""
+    return [(float(m.group(1)), m.group(2), m.group(3)) for m in (MODE_LINE.search(ln) for ln in fly.lines) if m]
+
+
+def longest_constant_command(truth: dict[str, np.ndarray], after: float) -> int:
+    """The most consecutive plant steps after sim time ``after`` that flew one and the same command: a plant that
+    catches up a stall steps many at once with the command it holds."""
+    T = np.column_stack([truth[f"T_cmd{i}"] for i in range(1, 5)])[truth["t"] >= after]
+    if len(T) < 2:
+        return len(T)
+    same = np.all(T[1:] == T[:-1], axis=1)
+    best = run = 0
+    for s in same:
+        run = run + 1 if s else 0
+        best = max(best, run)
+    return best + 1
+
+
+def recovery_numbers(truth: dict[str, np.ndarray], t_event: float, within: float = 0.05) -> dict[str, float]:
+    """After ``t_event`` (sim s): the lowest height, the largest distance from the hover point, and the time from
+    the event until the vehicle stays within ``within`` m of it to the end (inf if never)."""
+    t = truth["t"]
+    after = t >= t_event
+    p = np.column_stack([truth["x"], truth["y"], truth["z"]])[after]
+    error = np.linalg.norm(p - HOVER, axis=1)
+    outside = np.flatnonzero(error > within)
+    if len(outside) and outside[-1] == len(error) - 1:
+        recovery = np.inf
+    else:
+        recovery = float(t[after][outside[-1] + 1] - t_event) if len(outside) else 0.0
+    return {"min_z": float(p[:, 2].min()) if len(p) else np.nan, "max_error": float(error.max()) if len(p) else np.nan,
+            "recovery_s": recovery, "on_ground": float(truth["on_ground"][after].max()) if len(p) else np.nan}
+
+
+def read_flight(log: Path) -> dict[str, np.ndarray]:
+    return read_truth(log)

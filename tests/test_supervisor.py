@@ -189,3 +189,27 @@ def test_monitor_shows_the_supervisor():
     text = console.export_text()
     for words in ("rotor_failure", "rotor 3 given up", "rotor given up: 3", "(69) +1.25", "rotor 3 0.93"):
         assert words in text, (words, text)
+
+
+@pytest.mark.parametrize("land_on_failure", [False, True])
+def test_a_rotor_given_up_reseeds_the_observer_also_when_the_landing_starts_at_once(land_on_failure):
+    """At a rotor failure the observer's disturbance estimate is set to the fast estimator's pre-onset baseline
+    (unexplained - change). Case 3 gives the rotor up and starts the landing in the same tick; that transfer used
+    to be skipped there, and the vehicle pitched past 40 deg in 0.6 s."""
+    s = Script(land_on_failure=land_on_failure)
+    s.tick(5)
+    s.suspected[0], s.fast[0] = True, 0.95
+    s.tick()
+    assert s.sup.failed[0] == 1
+    assert s.sup.mode == ("emergency_landing" if land_on_failure else "rotor_failure")
+    unexplained, change = np.array([[0.5, 4.0, -6.0, 0.2]]), np.array([[0.3, 3.0, -7.0, 0.1]])
+    fast = FaultEstimate(unexplained, change, np.array([[0.95, 0, 0, 0]]), np.zeros(1),
+                         np.array([[True, False, False, False]]))
+    meas = Measurement(s.t, np.array([[0.0, 0.0, 1.0]]), np.zeros((1, 3)))
+    est = StateEstimate(np.array([[0.0, 0.0, 1.0]]), np.zeros((1, 3)), np.full((1, 3), 0.1), np.zeros((1, 3)),
+                        np.zeros((1, 3)), np.full((1, 3), 2.0))
+    shift = s.sup.disturbance_shift(meas, est, fast, np.full((1, 4), 4.0))
+    assert shift is not None
+    baseline = unexplained - change
+    np.testing.assert_allclose(shift[0, 2], baseline[0, 0] - 0.1)
+    np.testing.assert_allclose(shift[0, 3:6], baseline[0, 1:] - 2.0)

@@ -277,8 +277,10 @@ class Supervisor:
         self._shift_loe = self.loe.copy()
         edges = switched = np.zeros(self.n, dtype=bool)
         if fast is not None:
-            switched = self.switched & (self.modes < EMERGENCY_LANDING)
-            edges = np.any(fast.suspected != self._shift_suspected, axis=1) & (self.modes < EMERGENCY_LANDING)
+            # Also while landing: Case 3 gives the rotor up and starts the landing in the same tick (skipping the
+            # transfer there pitched the vehicle past 40 deg in 0.6 s and lost it).
+            switched = self.switched & (self.modes < LANDED)
+            edges = np.any(fast.suspected != self._shift_suspected, axis=1) & (self.modes < LANDED)
             self._shift_suspected = fast.suspected.copy()
         if not np.any(d_gamma) and not np.any(edges):
             return None

@@ -266,7 +266,7 @@ class PlantServer:
         if unit != mavlink2.FAILURE_UNIT_SYSTEM_MOTOR:
             ack(mavlink2.MAV_RESULT_UNSUPPORTED, f"failure unit {unit:g} not supported (motor=101)")
             return
-        if instance != int(instance) or not 0 <= instance <= 4:
+        if not np.isfinite(instance) or instance != int(instance) or not 0 <= instance <= 4:  # NaN/inf: no crash
             ack(mavlink2.MAV_RESULT_DENIED, f"motor instance must be 1..4 (0 = all), got {instance:g}")
             return
         rotor = int(instance)

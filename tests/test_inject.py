@@ -146,3 +146,20 @@ def test_out_of_range_injections_are_refused_with_a_reason(plant, mav_peer, caps
     assert rc == 0 and "ACCEPTED" in out, out
     assert read_param(gcs, "LOE1") == 0.0  # clear removes every fault
     assert sitl.proc.poll() is None  # the plant is still waiting for a companion, alive
+
+
+@pytest.mark.parametrize("instance", [float("nan"), float("inf")])
+def test_a_motor_instance_that_is_not_a_number_is_denied_not_a_crash(plant, mav_peer, instance):
+    """Found by tools/fuzz_links.py: INJECT_FAILURE with NaN or inf as the motor instance made the plant raise
+    (int(nan)) and exit with a traceback. It is denied like any other bad instance, and the plant flies on."""
+    sitl, port = plant("--scenario", "hover", "--duration", "2", "--idle-timeout", "60")
+    gcs = mav_peer(wire.GCS_SYSID, wire.GCS_COMPID)
+    gcs.target = (LOOPBACK, port)
+    gcs.send(mavlink2.MAVLink_command_long_message(wire.PLANT_SYSID, wire.PLANT_COMPID,
+                                                   mavlink2.MAV_CMD_INJECT_FAILURE, 0,
+                                                   mavlink2.FAILURE_UNIT_SYSTEM_MOTOR, mavlink2.FAILURE_TYPE_OFF,
+                                                   instance, 0, 0, 0, 0))
+    msg, _ = gcs.recv(lambda m: m.get_type() == "COMMAND_ACK", timeout=5)
+    assert msg.result == mavlink2.MAV_RESULT_DENIED
+    time.sleep(0.2)
+    assert sitl.proc.poll() is None, sitl.output[-2000:]

@@ -361,6 +361,7 @@ class Companion:
         self.failsafe = PoseLossFailsafe.from_config(root.sub("failsafe"), stack.p,
                                                      landing.s.floor if landing is not None else 0.0)
         self.coasted = 0  # lockstep: rejected poses answered from a coasted measurement
+        self.late_answers = 0  # lockstep: resent poses that never arrived first, answered with the newest command
         self._failsafe_logged = 0  # failsafe transitions printed so far
         self._last_hold_tick = -np.inf  # perf_counter time of the last real-time failsafe tick
         self.flight_over = False  # the plant said so (HEARTBEAT system_status FLIGHT_OVER_STATUS)
@@ -392,6 +393,9 @@ class Companion:
         if self.last_time_usec is not None and pose.time_usec <= self.last_time_usec:
             if pose.time_usec in self.recent_answers:
                 self.endpoint.send(self.recent_answers[pose.time_usec])  # the plant resent: our answer was lost
+            elif self.lockstep and self.recent_answers and \
+                    pose.time_usec >= self.last_time_usec - RESEND_WINDOW * self.gate.period_usec:
+                self._answer_late(pose.time_usec)
             else:
                 self.endpoint.counters["time_backwards"] += 1
             return False
@@ -400,7 +404,7 @@ class Companion:
             self.gate.reject(reason)
             self.endpoint.counters["nonfinite" if reason == "nonfinite" else "out_of_range"] += 1
             self.endpoint.counters["gate_" + reason] += 1
-            if self.lockstep and self.gate.last is not None and reason != "time_ahead":
+            if self.lockstep and self.gate.is_next(pose.time_usec):
                 self._coast(pose.time_usec, received)
             return False
         lost_for = self._lost_for(pose.time_usec, received)
@@ -430,6 +434,19 @@ class Companion:
         self.armed = True
         self._answer(record, pose.time_usec, received)
         return True
+
+    def _answer_late(self, time_usec: int) -> None:
+        """Lockstep: the plant resent pose ``time_usec``, which never arrived the first time (a lost datagram),
+        while the companion has flown later poses: the plant cannot step on without an answer to it, and the
+        companion cannot go back in time, so the newest command answers it (one period early: it was computed
+        for a later pose). Without this one lost pose stops the flight (the plant waits for ever)."""
+        newest = self.recent_answers[next(reversed(self.recent_answers))]
+        answer = wire.actuator_message(time_usec, np.asarray(newest.controls[:4], float), True, self.lockstep)
+        self.recent_answers[time_usec] = answer
+        if len(self.recent_answers) > RESEND_WINDOW:
+            del self.recent_answers[next(iter(self.recent_answers))]
+        self.late_answers += 1
+        self.endpoint.send(answer)
 
     def _lost_for(self, time_usec: int, received: float) -> float:
         """How long no pose has been accepted: sim time in lockstep (the plant's clock), wall time in real time."""
@@ -582,7 +599,7 @@ class Companion:
             fs = self.failsafe
             print(f"[fly] pose gate: {self.gate.summary()} coasted={self.coasted}; failsafe: "
                   f"activations={fs.activations} ticks={fs.ticks} longest_loss_s={fs.longest_loss:.3f} "
-                  f"mode={fs.mode or 'none'}", flush=True)
+                  f"mode={fs.mode or 'none'} late_answers={self.late_answers}", flush=True)
         return rc
 
     def _poll_timeout(self) -> float:

@@ -19,8 +19,9 @@ A pose is accepted only if
   re-acquired after a dropout.
 
 A rejected pose changes nothing here (not the last accepted pose, not the clock); it is counted by reason in
-``rejected``. In lockstep the companion still answers it from a coasted measurement and tells the gate with
-:meth:`answered` (the plant's clock moved on, the last accepted pose did not). Settings: the ``[pose_gate]``
+``rejected``. In lockstep the companion still answers it from a coasted measurement if it is the next pose
+(:meth:`is_next`) and tells the gate with :meth:`answered` (the plant's clock moved on, the last accepted pose
+did not); a refused pose stamped further ahead moves no clock. Settings: the ``[pose_gate]``
 table of the companion config.
 """
 
@@ -165,6 +166,15 @@ class PoseGate:
 
     def reject(self, reason: str) -> None:
         self.rejected[reason] += 1
+
+    def is_next(self, time_usec: int) -> bool:
+        """Lockstep: ``time_usec`` is the stamp of the pose after the last one answered (the plant sends its
+        poses in order): only such a pose, refused, is answered from a coasted measurement. A refused pose
+        stamped further ahead is answered by nobody and moves no clock (the plant sends it again if it was
+        its own)."""
+        if self.last is None or self.clock_usec is None:
+            return False
+        return self.clock_usec < time_usec <= self.clock_usec + (3 * self.period_usec) // 2
 
     def answered(self, time_usec: int) -> None:
         """Lockstep: a rejected pose stamped ``time_usec`` was answered from a coasted measurement."""

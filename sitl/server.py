@@ -40,6 +40,7 @@ from sitl.truthlog import TruthLog
 
 PARAM_REAL32 = mavlink2.MAV_PARAM_TYPE_REAL32
 LOCKSTEP_AHEAD = 2  # poses sent ahead of the one being answered, when the mocap delay allows it
+LOCKSTEP_RESEND = 0.25  # s without the answer awaited: every unanswered pose is sent again (a datagram was lost)
 STALL_REANCHOR = 0.1  # s behind real time after which a real-time plant takes its own stall as a pause
 GROUND_STATION_WINDOW = 10.0  # s: a ground station is an address that talked to the plant this recently
 MAX_GROUND_STATIONS = 4  # HEARTBEAT goes to at most this many (the least recently heard gives way)
@@ -423,7 +424,7 @@ class PlantServer:
                 now = time.monotonic()
                 if now - waiting_since > self.idle_timeout:
                     raise StopFlightError(f"companion stopped answering at t={self.plant.t:.3f} s")
-                if now - last_resend > 1.0:  # a datagram may have been lost: send the unanswered poses again
+                if now - last_resend > LOCKSTEP_RESEND:
                     last_resend = now
                     for j in sorted(sent):
                         self.endpoint.send(sent[j])

@@ -26,6 +26,7 @@ from sitl.truthlog import read_truth
 LOOPBACK = "127.0.0.1"
 HOVER = np.array([0.0, 0.0, 0.7])  # the hover scenario's reference (configs/scenarios/hover.toml)
 ATT_POS_MOCAP_ID = 138
+HIL_ACTUATOR_CONTROLS_ID = 93
 MODE_LINE = re.compile(r"\[fly t=\s*([\d.]+)\] mode (\S+): (.*)")
 
 
@@ -36,9 +37,20 @@ def message_id(datagram: bytes) -> int | None:
     return None
 
 
+def stamped(datagram: bytes) -> tuple[int, int] | None:
+    """(message id, time_usec) of an ATT_POS_MOCAP or HIL_ACTUATOR_CONTROLS frame (time_usec is the first field
+    of both, uint64 little endian), None for anything else."""
+    mid = message_id(datagram)
+    if mid not in (ATT_POS_MOCAP_ID, HIL_ACTUATOR_CONTROLS_ID) or len(datagram) < 18:
+        return None
+    return mid, int.from_bytes(datagram[10:18], "little")
+
+
 class PoseRelay:
     """A UDP relay on loopback between a companion (which names ``port`` as its plant) and the plant at
-    ``plant_port``: every datagram passes unchanged, except the plant's poses while :meth:`drop_poses` says so."""
+    ``plant_port``: every datagram passes unchanged, except the plant's poses while :meth:`drop_poses` says so
+    and the first datagram of each (message id, time_usec) in ``drop_once``, either way (a lost pose or a lost
+    answer; what is sent again passes)."""
 
     def __init__(self, plant_port: int):
         self.front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -51,6 +63,7 @@ class PoseRelay:
         self.drop_until = -np.inf
         self.dropped = 0
         self.dropping_since: float | None = None
+        self.drop_once: set[tuple[int, int]] = set()  # (message id, time_usec) to lose once
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True, name="pose-relay")
         self._thread.start()
@@ -67,6 +80,11 @@ class PoseRelay:
                 try:
                     data, addr = sock.recvfrom(4096)
                 except OSError:
+                    continue
+                key = stamped(data)
+                if key is not None and key in self.drop_once:
+                    self.drop_once.discard(key)
+                    self.dropped += 1
                     continue
                 if sock is self.front:
                     self.companion = addr
@@ -124,10 +142,10 @@ class RealtimeHover:
 
 
 def start_realtime_hover(log: Path, duration: float, relay: bool = False, fly_args: tuple[str, ...] = (),
-                         echo: bool = False, scenario: str = "hover") -> RealtimeHover:
+                         echo: bool = False, scenario: str = "hover", realtime: bool = True) -> RealtimeHover:
     """Start the plant and the companion of a real-time hover of ``duration`` s (``stop()`` them in any case);
-    ``scenario``: the hover scenario or one based on it."""
-    common = ["--realtime", "--scenario", scenario, "--duration", str(duration)]
+    ``scenario``: the hover scenario or one based on it; ``realtime=False``: the same in lockstep."""
+    common = [*(["--realtime"] if realtime else []), "--scenario", scenario, "--duration", str(duration)]
     plant, port = start_plant([*common, "--log", str(log)], echo=echo)
     started = time.monotonic()
     the_relay = None

@@ -24,7 +24,15 @@ from qfc.wire import mavlink as wire
 from qfc.wire.mavlink import mavlink2
 from sitl.truthlog import read_truth
 from tests.companion_harness import fly_harness, set_fields
-from tests.process_faults import HOVER, mode_lines, recovery_numbers, stall, start_realtime_hover
+from tests.process_faults import (
+    ATT_POS_MOCAP_ID,
+    HIL_ACTUATOR_CONTROLS_ID,
+    HOVER,
+    mode_lines,
+    recovery_numbers,
+    stall,
+    start_realtime_hover,
+)
 from tests.support import LOOPBACK, counters, free_udp_port, last_line
 
 STALL_AT = 7.0  # s of sim time: the vehicle has taken off from the floor and hovers at 0.7 m
@@ -119,6 +127,59 @@ def test_kill_9_of_the_plant_ends_the_companion_non_zero_saying_why(realtime_hov
     modes = [m for _, m, _ in mode_lines(flight.fly)]
     assert modes[:2] == ["failsafe_hold", "failsafe_land"], flight.fly.output
     assert "Traceback" not in flight.fly.output
+
+
+LOST_AT = 7_000_000  # us: the stamp of the datagram lost in the lockstep flights (hovering at 0.7 m)
+LOCKSTEP_FLIGHT = 10.0  # s
+
+
+def hover_errors(truth: dict[str, np.ndarray], after: float) -> np.ndarray:
+    """Distance (m) from the hover point at each row after sim time ``after``."""
+    rows = truth["t"] >= after
+    return np.linalg.norm(np.column_stack([truth[a] for a in "xyz"])[rows] - HOVER, axis=1)
+
+
+@pytest.fixture(scope="module")
+def clean_lockstep_hover(tmp_path_factory):
+    """The plant's truth of a lockstep hover through a relay that loses nothing."""
+    log = tmp_path_factory.mktemp("clean") / "truth.csv"
+    flight = start_realtime_hover(log, LOCKSTEP_FLIGHT, relay=True, realtime=False)
+    try:
+        assert flight.finish(60) == (0, 0), flight.fly.output[-3000:]
+        return read_truth(flight.log)
+    finally:
+        flight.stop()
+
+
+@pytest.mark.parametrize("lost", ["pose", "answer"])
+def test_one_lost_datagram_does_not_stop_a_lockstep_flight(realtime_hover, clean_lockstep_hover, lost):
+    """Lockstep with poses sent ahead (the realistic profile's 6 ms mocap delay): the plant's pose at 7 s is lost
+    on the way (or the companion's answer to it). Before, a lost pose stopped the flight: the companion had
+    flown the later poses and took the plant's resend as time going backwards, the plant waited for an answer
+    that never came and gave up after its idle timeout. Now the resend is answered with the newest command and
+    the flight ends on time. A lost answer is sent again as it was: the flight is the clean one, bit for bit. A
+    lost pose is one measurement the observer never sees: the sliding-mode loop's noise-floor motion takes
+    another path (a few mm in the harness too, with the command held instead), within the clean flight's own
+    hover error."""
+    flight = realtime_hover(relay=True, realtime=False, duration=LOCKSTEP_FLIGHT)
+    flight.relay.drop_once.add((ATT_POS_MOCAP_ID if lost == "pose" else HIL_ACTUATOR_CONTROLS_ID, LOST_AT))
+    assert flight.finish(60) == (0, 0), (flight.plant.output[-1500:], flight.fly.output[-1500:])
+    assert flight.relay.dropped == 1
+    truth, clean = read_truth(flight.log), clean_lockstep_hover
+    assert truth["t"][-1] == clean["t"][-1]
+    position = np.column_stack([truth[a] for a in "xyz"])
+    clean_position = np.column_stack([clean[a] for a in "xyz"])
+    before = truth["t"] < LOST_AT * 1e-6
+    assert np.array_equal(position[before], clean_position[before])
+    gate = counters(last_line(flight.fly.output, "[fly] pose gate:"))
+    if lost == "answer":
+        assert np.array_equal(position, clean_position)
+        assert gate["late_answers"] == 0, flight.fly.output[-1500:]
+        return
+    assert gate["late_answers"] == 1, flight.fly.output[-1500:]
+    assert np.abs(position - clean_position).max() < 0.005
+    error, clean_error = hover_errors(truth, LOST_AT * 1e-6).max(), hover_errors(clean, LOST_AT * 1e-6).max()
+    assert error < 1.5 * clean_error + 0.001, (error, clean_error)
 
 
 def play_plant(me, poses: int) -> None:

@@ -104,6 +104,29 @@ def test_a_pose_stamped_half_a_second_ahead_drops_no_real_pose(clean_flight, loc
         assert deviation(flight, clean_flight) == 0.0  # refused before it changed anything
 
 
+def implausible_ahead_by(periods: int):
+    """A tamper that adds, after the plant's pose at BAD_STEP, a copy stamped ``periods`` steps later and 1 m off
+    (inside the lockstep window, so refused as a jump, not as time_ahead)."""
+    def tamper(k, stamp, msg):
+        if k != BAD_STEP:
+            return [msg]
+        return [msg, set_fields(time_usec=stamp + 2000 * periods, x=lambda x: x + 1.0)(msg)]
+
+    return tamper
+
+
+def test_a_refused_pose_stamped_ahead_moves_no_lockstep_clock(clean_flight):
+    """Lockstep: a refused pose stamped 3 periods ahead was answered from a coasted measurement and moved the
+    companion's clock to its stamp: the plant's next two poses were then time going backwards (a plant that
+    sends ahead waits for their answers). Only the next pose is coasted now; this one is answered by nobody,
+    and the flight is the clean one, bit for bit."""
+    flight = fly_harness(SCENARIO, DURATION, free_udp_port(), implausible_ahead_by(3))
+    c = flight.companion
+    assert c.gate.rejected["position_jump"] == 1 and c.coasted == 0 and c.late_answers == 0
+    assert c.endpoint.counters["time_backwards"] == 0 and not flight.unanswered
+    assert deviation(flight, clean_flight) == 0.0
+
+
 def test_a_rejected_pose_changes_no_state():
     """Real time (no coasting): after a refused pose the clock, the yaw unwrapper, the observer and the gate's
     reference are what they were."""

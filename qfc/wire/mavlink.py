@@ -52,6 +52,9 @@ NO_POSE_USEC = 2**64 - 1
 FLIGHT_OVER_STATUS = mavlink2.MAV_STATE_POWEROFF
 
 MAX_DATAGRAM = 2048
+# Bytes of kernel receive buffer asked for each endpoint (the kernel caps it at net.core.rmem_max): a flood of
+# large junk datagrams then costs the real poses behind it nothing while the loop is busy for a few ms.
+RECEIVE_BUFFER = 4 * 1024 * 1024
 QUATERNION_NORM_TOLERANCE = 0.1  # a quaternion further than this from unit norm is refused
 
 
@@ -212,6 +215,10 @@ class Endpoint:
             reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
             host_problem = isinstance(exc, socket.gaierror) or getattr(exc, "errno", None) == errno.EADDRNOTAVAIL
             raise BindError(bind, reason, host_problem) from None
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
+        except OSError:
+            pass  # the default buffer still works
         self.sock.setblocking(False)
         self.address = self.sock.getsockname()
         self.peer = resolve(peer) if peer is not None else None

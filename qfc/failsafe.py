@@ -15,7 +15,9 @@ qfc.loop.FlightStack.hold_step), at its loop rate; past ``land_after`` it lands:
 
 When the gate accepts a pose again the companion flies the mode it had (the supervisor's, which the failsafe
 never changed); a vehicle that was already landing asks the supervisor, if there is one, to land from there with
-the poses back. For ``settle_time`` after that the supervisor acts on the fault picture of before the loss
+the poses back (or after a gap in the poses that nobody flew: this process was stopped). For ``settle_time``
+after that, and then until the diagnosers are quiet but at most ``settle_limit``, the supervisor acts on the
+fault picture of before the loss
 (qfc.loop.FlightStack.freeze_fault_picture): the diagnosers, which the failsafe did not run, see the jump from the
 coasted estimate to the measured pose (3.5 deg of attitude after 0.5 s) as a fault, and a healthy vehicle was
 given a failed rotor and crashed. Every transition has a reason in ``events`` (t, mode, reason), which the
@@ -52,6 +54,7 @@ class FailsafeSettings:
     touchdown_height: float = 0.05  # m above the floor
     spin_down_time: float = 0.5  # s
     settle_time: float = 1.5  # s after the poses return that the supervisor keeps the fault picture of before
+    settle_limit: float = 4.0  # s: ... and after settle_time until the diagnosers are quiet, at most this long
     reacquire_time: float = 0.3  # s over which the offset of the coasted estimate to the poses back decays
 
     @classmethod
@@ -63,6 +66,7 @@ class FailsafeSettings:
         land_after = s.number("land_after", d.land_after, lo=0.0, lo_open=True)
         if land_after < hold_after:
             raise s._fail("land_after", f"must be >= hold_after ({hold_after:g} s), got {land_after:g}")
+        settle_time = s.number("settle_time", d.settle_time, lo=0.0)
         return cls(
             hold_after, land_after,
             s.number("hold_descent_rate", d.hold_descent_rate, lo=0.0),
@@ -71,7 +75,8 @@ class FailsafeSettings:
             s.number("floor", floor),
             s.number("touchdown_height", d.touchdown_height, lo=0.0, lo_open=True),
             s.number("spin_down_time", d.spin_down_time, lo=0.0, lo_open=True),
-            s.number("settle_time", d.settle_time, lo=0.0),
+            settle_time,
+            s.number("settle_limit", max(d.settle_limit, settle_time), lo=settle_time),
             s.number("reacquire_time", d.reacquire_time, lo=0.0),
         )
 

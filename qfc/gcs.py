@@ -179,8 +179,8 @@ class GcsView:
         queue = getattr(self, "queue", None)  # the worker may wake before __init__ has stored it
         c = self.companion
         if c is not None:
-            lat = c.stats.latencies[-200:]
-            if lat:
+            lat = c.stats.latencies.recent()
+            if len(lat):
                 load = int(min(1000, 1000 * float(np.median(lat)) / c.stats.period))
             counters = c.endpoint.counters
             errors = min(65535, counters.dropped())

@@ -38,6 +38,7 @@ from qfc.messages import (
     Wrench,
 )
 from qfc.model import QBall2Params, mixer_matrix
+from qfc.observers.reacquire import REACQUIRE_WINDOW
 from qfc.pose_gate import PoseGate
 from qfc.supervisor.landing import trajectory_centre
 from qfc.wire import mavlink as wire
@@ -68,6 +69,8 @@ COMPANION_SECTIONS = ("pose_gate", "failsafe")
 # every unanswered pose again: the companion answers a resend of its last three poses; older ones are dropped as
 # time going backwards.
 RESEND_WINDOW = 3
+# A step longer than this many periods is a gap in the poses: the estimators re-acquire (qfc.observers.reacquire).
+GAP_PERIODS = 10
 
 
 def companion_config(
@@ -75,6 +78,13 @@ def companion_config(
 ) -> tuple[dict[str, Any], str]:
     path = resolve(name, "companion")
     return merge(load_toml(path), overrides or {}), str(path)
+
+
+def picture_quiet(diagnosis: Diagnosis | None, fast: FaultEstimate | None) -> bool:
+    """Neither diagnoser says anything: no detection (40), no alarm, no suspected rotor (every vehicle)."""
+    if diagnosis is not None and (np.any(diagnosis.detected) or np.any(diagnosis.alarms)):
+        return False
+    return fast is None or not np.any(fast.suspected)
 
 
 class FlightStack:
@@ -123,20 +133,36 @@ class FlightStack:
         # picture of before the loss until sim time fault_picture_until (freeze_fault_picture).
         self._fault_picture: tuple[Diagnosis | None, FaultEstimate | None] | None = None
         self.fault_picture_until = -np.inf
+        self.fault_picture_limit = -np.inf  # ... and after it, until the diagnosers are quiet, at most this
         self._frozen = False
         self._disturbance = DisturbanceMean(n_vehicles)
         self._holding = False  # the last tick was the failsafe's
+        self.gap = False  # the last step was longer than GAP_PERIODS periods
+        self.reacquisitions = 0  # gaps after which the estimators started again from the poses
 
     def _advance(self, t: float) -> float:
-        """The step from the last tick to sim time t (clamped to 1e-5 .. 10 periods); t becomes the last tick."""
+        """The step from the last tick to sim time t (clamped to 1e-5 .. GAP_PERIODS periods); t becomes the last
+        tick. A longer step is a gap in the poses (``self.gap``)."""
         dt = self.dt_nominal if self.last_t is None else t - self.last_t
-        dt = min(max(dt, 1e-5), 10 * self.dt_nominal)
+        self.gap = dt > GAP_PERIODS * self.dt_nominal
+        dt = min(max(dt, 1e-5), GAP_PERIODS * self.dt_nominal)
         self.last_t = t
         return dt
+
+    def _reacquire(self) -> None:
+        """After a gap in the poses (this process was stopped) the observer and the diagnosers start again from
+        the measurements instead of integrating a stale state across it (qfc.observers.reacquire)."""
+        samples = max(1, int(round(REACQUIRE_WINDOW / self.dt_nominal)))
+        for module in (self.observer, self.diagnoser, self.fault_estimator):
+            if module is not None and hasattr(module, "reacquire"):
+                module.reacquire(samples)
+        self.reacquisitions += 1
 
     def step(self, meas: Measurement, thrust_scale: float | None = None) -> TickRecord:
         """One tick on a measurement; ``thrust_scale`` (the failsafe's spin-down) scales the rotor commands."""
         dt = self._advance(meas.t)
+        if self.gap:
+            self._reacquire()
         est = self.observer.step(meas, self.applied, dt)
         self._holding = False
         self._disturbance.update(est, dt)
@@ -148,11 +174,13 @@ class FlightStack:
         ref = self.trajectory.evaluate(meas.t)
         sup, decision = self.supervisor, None
         if sup is not None:
-            if meas.t < self.fault_picture_until and self._fault_picture is not None:
+            if self._fault_picture is not None and (meas.t < self.fault_picture_until or (
+                    meas.t < self.fault_picture_limit and not picture_quiet(diagnosis, fast))):
                 seen, seen_fast = self._fault_picture  # the diagnosers are re-converging after a pose loss
             else:
                 seen, seen_fast = diagnosis, fast
                 self._fault_picture, self._frozen = (diagnosis, fast), False
+                self.fault_picture_limit = -np.inf
             decision = sup.decide(meas, est, seen, seen_fast, ref, dt)
             ref = decision.reference
             shift = sup.disturbance_shift(meas, est, seen_fast, expected)
@@ -184,7 +212,8 @@ class FlightStack:
         position, eta1 = est.xi1.copy(), est.eta1.copy()
         hosm = getattr(self.observer, "hosm", None)
         if getattr(hosm, "discretization", "euler") == "implicit":
-            h = self.dt_nominal if self.last_t is None else min(max(t - self.last_t, 0.0), 10 * self.dt_nominal)
+            h = self.dt_nominal if self.last_t is None else \
+                min(max(t - self.last_t, 0.0), GAP_PERIODS * self.dt_nominal)
             position += h * est.xi2
             eta1 += h * est.eta2
         return Measurement(t, position, eta1)
@@ -214,14 +243,18 @@ class FlightStack:
         self._deliver(rotors, sup.loe if sup is not None else None)
         return TickRecord(meas, ref, est, att, wrench, rotors)
 
-    def freeze_fault_picture(self, until: float) -> None:
+    def freeze_fault_picture(self, until: float, limit: float | None = None) -> None:
         """Until sim time ``until`` the supervisor acts on the diagnosis and fast estimate it had last, not on
         the diagnosers' outputs: after a pose loss (the failsafe flew without them) their filters see the jump
-        from the coasted estimate to the measured pose, and a healthy vehicle looked like a failed rotor."""
+        from the coasted estimate to the measured pose, and a healthy vehicle looked like a failed rotor. After
+        ``until`` the old picture stays until the diagnosers are quiet (no detection, no alarm, no suspicion:
+        :func:`picture_quiet`), at most until ``limit``: after a stall of this process the plant's rotors may
+        have spun down (its ESC timeout), and the residuals of the thrust deficit took 1.6 s to clear."""
         if self._fault_picture is not None and not self._frozen:
             self._fault_picture = copy.deepcopy(self._fault_picture)  # the diagnosers may update theirs in place
         self._frozen = True
         self.fault_picture_until = until
+        self.fault_picture_limit = until if limit is None else max(until, limit)
 
     def _guard(self, rotors: RotorThrusts) -> None:
         """Never send NaN: fall back to hover thrust and count it; count saturated ticks."""
@@ -290,31 +323,71 @@ class Reacquisition:
         return t - self.t0 >= self.duration
 
 
+class LatencyRecord:
+    """Latencies of a whole flight in constant memory: a histogram of 1 us bins up to ``HISTOGRAM_S`` (longer
+    ones in an overflow bin; the maximum kept exactly) for the quantiles at exit, and a ring of the last
+    ``RECENT`` values for live telemetry (read from other threads: a copy, never an iteration). A list of every
+    latency grew by one float per tick (28 MiB over 30 min at 500 Hz)."""
+
+    HISTOGRAM_S = 0.1
+    RECENT = 200
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(int(round(self.HISTOGRAM_S * 1e6)) + 1, dtype=np.int64)  # last bin: overflow
+        self.n = 0
+        self.max = 0.0
+        self._ring = np.zeros(self.RECENT)
+
+    def add(self, seconds: float) -> None:
+        self.counts[min(max(int(seconds * 1e6), 0), len(self.counts) - 1)] += 1
+        self._ring[self.n % self.RECENT] = seconds
+        self.n += 1
+        self.max = max(self.max, seconds)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def recent(self) -> np.ndarray:
+        """The last (at most RECENT) latencies, oldest first, seconds."""
+        ring, n = self._ring.copy(), self.n
+        if n < self.RECENT:
+            return ring[:n]
+        return np.roll(ring, -(n % self.RECENT))
+
+    def quantile(self, q: float) -> float:
+        """The q-quantile in seconds, to the bin (1 us); inf if it lies in the overflow bin."""
+        if self.n == 0:
+            return float("nan")
+        index = int(np.searchsorted(np.cumsum(self.counts), q * self.n, side="left"))
+        return float("inf") if index >= len(self.counts) - 1 else (index + 0.5) * 1e-6
+
+
 class LoopStats:
     """Loop health: latency from pose received to thrust sent, and missed deadlines."""
 
     def __init__(self, period: float):
         self.period = period
-        self.latencies: list[float] = []
-        self.waits: list[float] = []  # from our answer to the next pose: the plant's turnaround
+        self.latencies = LatencyRecord()
+        self.waits = LatencyRecord()  # from our answer to the next pose: the plant's turnaround
         self.missed = 0
         self.skipped_poses = 0
         self.ticks = 0
 
     def record(self, latency: float) -> None:
         self.ticks += 1
-        self.latencies.append(latency)
+        self.latencies.add(latency)
         if latency > self.period:
             self.missed += 1
 
     def summary(self) -> str:
-        if not self.latencies:
+        lat = self.latencies
+        if not len(lat):
             return "no ticks"
-        lat = np.array(self.latencies) * 1e6
-        wait = f" plant_turnaround_us median={np.median(self.waits) * 1e6:.0f}" if self.waits else ""
+        wait = f" plant_turnaround_us median={self.waits.quantile(0.5) * 1e6:.0f}" if len(self.waits) else ""
         return (
-            f"ticks={self.ticks} latency_us median={np.median(lat):.0f} p99={np.percentile(lat, 99):.0f} "
-            f"max={lat.max():.0f}{wait} missed_deadlines={self.missed} skipped_poses={self.skipped_poses}"
+            f"ticks={self.ticks} latency_us median={lat.quantile(0.5) * 1e6:.0f} "
+            f"p99={lat.quantile(0.99) * 1e6:.0f} max={lat.max * 1e6:.0f}{wait} missed_deadlines={self.missed} "
+            f"skipped_poses={self.skipped_poses}"
         )
 
 
@@ -419,13 +492,13 @@ class Companion:
         if fs.active:
             left = fs.recovered(meas.t, lost_for, self._flown_mode())
             if left is not None:
-                self.stack.freeze_fault_picture(meas.t + fs.s.settle_time)
+                self.stack.freeze_fault_picture(meas.t + fs.s.settle_time, meas.t + fs.s.settle_limit)
                 self._reacquire = Reacquisition(self.stack.coasted_measurement(meas.t), meas, fs.s.reacquire_time)
             if left == LAND and self.stack.supervisor is not None:
                 self.stack.supervisor.request_land(f"failsafe: poses back after {lost_for:.3f} s while landing")
         elif lost_for >= fs.s.hold_after and not self.lockstep:
             # A gap nobody flew (this process was stopped): the diagnosers see the jump as well.
-            self.stack.freeze_fault_picture(meas.t + fs.s.settle_time)
+            self.stack.freeze_fault_picture(meas.t + fs.s.settle_time, meas.t + fs.s.settle_limit)
         if self._reacquire is not None:
             meas = self._reacquire.blend(meas)
             if self._reacquire.done(meas.t):
@@ -503,7 +576,7 @@ class Companion:
             if len(self.recent_answers) > RESEND_WINDOW:
                 del self.recent_answers[next(iter(self.recent_answers))]
             if self.last_sent is not None:
-                self.stats.waits.append(received - self.last_sent)
+                self.stats.waits.add(received - self.last_sent)
         self.endpoint.send(answer)
         self.last_sent = time.perf_counter()
         if from_pose:

@@ -48,14 +48,19 @@ class HarnessFlight:
 
 def fly_harness(scenario: str, duration: float, peer_port: int, tamper: Tamper | None = None,
                 lockstep: bool = True, companion_overrides: dict | None = None,
-                setup: Callable[[Companion], None] | None = None, seed: int | None = None) -> HarnessFlight:
+                setup: Callable[[Companion], None] | None = None, seed: int | None = None,
+                command_timeout: float | None = None, plant_overrides: dict | None = None,
+                initial_command: float = 0.0) -> HarnessFlight:
     """Fly ``scenario`` for ``duration`` s; ``peer_port``: a loopback port the companion's endpoint names as the
     plant (nothing is sent there: the harness takes the answers). In real time (``lockstep=False``) the
     companion's receive time is the pose's sim time (a plant on time, no jitter). ``setup`` gets the companion
-    before the first pose (to add taps); ``seed``: the plant's (default: the scenario's)."""
+    before the first pose (to add taps); ``seed``: the plant's (default: the scenario's); ``command_timeout``: s
+    without an answer after which the plant spins the rotors down, as the real-time plant's ESC timeout does
+    (default: the last command is held); ``plant_overrides``: tables merged into the scenario's plant config;
+    ``initial_command``: N per rotor the plant holds until the first answer (a companion that starts late)."""
     scn = load_scenario(scenario)
     run = {"plant": {"duration": duration, "seed": scn.seed if seed is None else seed}}
-    cfg = plant_config(scn.profile, merge(scn.plant_overrides, run), scn.source)
+    cfg = plant_config(scn.profile, merge(merge(scn.plant_overrides, plant_overrides or {}), run), scn.source)
     plant = Plant(cfg)
     ccfg, src = companion_config(scn.companion, merge(scn.companion_overrides, companion_overrides or {}))
     stack = FlightStack(ccfg, src, load_vehicle(ccfg.get("vehicle", {}).get("name", "qball2")), 1, cfg.step)
@@ -72,8 +77,9 @@ def fly_harness(scenario: str, duration: float, peer_port: int, tamper: Tamper |
         setup(companion)
     n_steps = int(round(cfg.duration / cfg.step))
     rows = np.empty((n_steps, len(COLUMNS)))
-    command = np.zeros((1, 4))
+    command = np.full((1, 4), float(initial_command))
     unanswered: list[int] = []
+    last_answer = 0  # stamp of the last answered pose
     try:
         for k in range(n_steps):
             position, eta1 = plant.measurement()
@@ -86,8 +92,11 @@ def fly_harness(scenario: str, duration: float, peer_port: int, tamper: Tamper |
                            and a.time_usec == stamp and a.mode & wire.ARMED_FLAG), None)
             if answer is None:
                 unanswered.append(stamp)
+                if command_timeout is not None and stamp - last_answer > command_timeout * 1e6:
+                    command = np.zeros((1, 4))
             else:
                 command = np.array([list(answer.controls[:4])]) * cfg.vehicle.T_max
+                last_answer = stamp
             plant.thrust_cmd = np.clip(command, 0.0, cfg.vehicle.T_max)
             rows[k] = plant.truth_row()
             plant.step(command)

@@ -50,3 +50,21 @@ def test_yaw_across_pi_is_unwrapped_before_the_controller(params, mav_peer):
     reference = np.array([r.wrench.torque[0, 2] for r in around_zero])
     assert np.abs(reference).max() > 1e-3
     np.testing.assert_allclose(yaw_moment, reference, rtol=0, atol=1e-9)  # without unwrapping: 0.2 N m off
+
+
+def test_loop_statistics_take_constant_memory():
+    """The soak found the companion's RSS growing ~2 MiB/min: every latency was appended to a list. The record
+    is a fixed histogram and a ring now; its quantiles are the exact ones to the 1 us bin."""
+    from qfc.loop import LatencyRecord
+
+    record = LatencyRecord()
+    size = record.counts.nbytes + record._ring.nbytes
+    values = np.random.default_rng(3).exponential(3e-4, 20_000)
+    for v in values:
+        record.add(float(v))
+    assert record.counts.nbytes + record._ring.nbytes == size and len(record) == 20_000
+    for q in (0.5, 0.99):
+        assert abs(record.quantile(q) - np.quantile(values, q)) <= 1.5e-6
+    assert record.max == values.max() and np.array_equal(record.recent(), values[-LatencyRecord.RECENT:])
+    record.add(0.5)  # past the histogram: the overflow bin, the maximum exact
+    assert record.max == 0.5 and record.quantile(1.0) == float("inf")

@@ -31,9 +31,11 @@ supervisor uses it as the first reaction only (qfc.supervisor).
 The psi channel's fault signature (K_tau/Jz per newton) is small against the mocap noise, so the filter
 tells rotor 1 from rotor 2 by theta and z at once, and rotors (1, 2) from (3, 4) through the sign of the
 phi/theta changes; gamma >= 0 (a loss, never a gain) makes a single-rotor hypothesis unique without psi.
-Before ``start_time`` (observer convergence) and below ``min_height`` (resting on the floor, taking off, touching
+Before ``start_time`` s after the first pose (observer convergence; a companion started in flight waits as
+long) and below ``min_height`` (resting on the floor, taking off, touching
 down: the floor's reaction is unexplained acceleration too) nothing is suspected, a raised suspicion is dropped,
-and the baseline follows delta.
+and the baseline follows delta; when the vehicle becomes active again the baseline is learned anew from the
+samples after that, and nothing is suspected before ``baseline_delay + baseline_window`` s of them.
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 from qfc.config import Section
 from qfc.messages import FaultEstimate, Measurement
 from qfc.model import QBall2Params, mixer_matrix, w_eta
+from qfc.observers.reacquire import SlopeWindow
 from qfc.registry import register
 
 HYPOTHESES: tuple[tuple[int, ...], ...] = tuple((i,) for i in range(4)) + tuple(combinations(range(4), 2))
@@ -92,6 +95,10 @@ class AbruptChangeEstimator:
         self._history = np.zeros((n_vehicles, self._delay + self._window, 4))  # ring buffer of calm delta
         self._filled = np.zeros(n_vehicles, dtype=np.int64)
         self._head = np.zeros(n_vehicles, dtype=np.int64)  # next slot to write, per vehicle
+        self._was_active = np.zeros(n_vehicles, dtype=bool)  # after start_time and above min_height last step
+        self.first_t: float | None = None  # sim time of the first pose seen: start_time counts from it
+        self._sum = np.zeros((n_vehicles, 4))  # sum of the samples in the baseline's window
+        self._count = np.zeros(n_vehicles, dtype=np.int64)  # samples in the baseline's window
         self.threshold, self.pair_margin = threshold, pair_margin
         self.persistence, self.release = persistence, release
         self.min_loe, self.min_thrust, self.start_time, self.min_height = min_loe, min_thrust, start_time, min_height
@@ -99,6 +106,8 @@ class AbruptChangeEstimator:
         self._MT = self._M.T
         self._damping = np.concatenate([[params.az], params.Lambda_eta])
         self.x = np.zeros((n_vehicles, 4, 3))  # (q, q', delta) per channel
+        self._reacquiring = SlopeWindow()
+        self._held_delta = np.zeros((n_vehicles, 4))
         self.baseline = np.zeros((n_vehicles, 4))
         self.initialized = False
         self.suspected = np.zeros((n_vehicles, 4), dtype=bool)
@@ -142,6 +151,10 @@ class AbruptChangeEstimator:
             self.initialized = True
             return self.x[:, :, 2], zeta
         x = self.x
+        phase, slope = self._reacquiring.step(y, dt) if self._reacquiring.active else ("", None)
+        if phase == "anchor":
+            x[:, :, 0] = y
+            return x[:, :, 2], zeta
         rate = x[:, :, 1]
         accel = zeta * (thrust @ self._MT)  # (36b) with the expected thrusts
         accel[:, 0] -= p.g
@@ -154,7 +167,18 @@ class AbruptChangeEstimator:
         x[:, :, 0] = q + self.K[:, 0] * innovation
         x[:, :, 1] = v + self.K[:, 1] * innovation
         x[:, :, 2] += self.K[:, 2] * innovation
+        if phase:  # inside the window: delta held
+            x[:, :, 2] = self._held_delta
+        if phase == "done":
+            x[:, :, 0], x[:, :, 1] = y, slope
         return x[:, :, 2], zeta
+
+    def reacquire(self, samples: int) -> None:
+        """After a gap in the poses: the filter starts again from the measurements, delta held over the window
+        (qfc.observers.reacquire)."""
+        if self.initialized:
+            self._reacquiring.start(samples)
+            self._held_delta = self.x[:, :, 2].copy()
 
     def step(self, meas: Measurement, thrust: np.ndarray, dt: float) -> FaultEstimate:
         """``thrust``: (N, 4) thrusts the rotors were expected to deliver over the last step (no fault)."""
@@ -165,8 +189,16 @@ class AbruptChangeEstimator:
         S = zeta[:, :, None] * self._M[None, :, :] * np.where(usable, thrust, 0.0)[:, None, :]
         best, stat, gammas = self._best_hypothesis(S, change)
         rows = np.arange(self.n)
-        active = (meas.t >= self.start_time) & (meas.position[:, 2] >= self.min_height)
-        alarm = active & (stat > self.threshold) & (gammas[rows, best].max(axis=1) >= self.min_loe)
+        if self.first_t is None:
+            self.first_t = meas.t
+        active = (meas.t - self.first_t >= self.start_time) & (meas.position[:, 2] >= self.min_height)
+        # A vehicle that becomes active (after start_time, lifting off) learns its baseline again from airborne
+        # samples and is armed once the baseline's history is full: a baseline taken on the floor holds the
+        # floor's reaction, and a suspicion raised on it froze that baseline for the rest of the flight.
+        self._forget(active & ~self._was_active)
+        self._was_active = active
+        armed = active & (self._filled >= self._delay + self._window)
+        alarm = armed & (stat > self.threshold) & (gammas[rows, best].max(axis=1) >= self.min_loe)
         # A hypothesis other than the raised one must win `persistence` samples in a row to be raised (it
         # replaces the raised one: a second rotor failing makes a pair win); the raised one is dropped after
         # `release` samples without an alarm.
@@ -176,7 +208,7 @@ class AbruptChangeEstimator:
         switch = candidate & (self._count >= self.persistence)
         self.current = np.where(switch, best, self.current)
         self._quiet = np.where(~alarm & (self.current >= 0), self._quiet + 1, 0)
-        self.current = np.where((self._quiet >= self.release) | ~active, -1, self.current)
+        self.current = np.where((self._quiet >= self.release) | ~armed, -1, self.current)
         raised = self.current >= 0
         self.suspected = np.where(raised[:, None], MEMBERS[np.maximum(self.current, 0)], False)
         # gamma of the raised hypothesis from the newest fit; a rotor whose thrust is too small to tell
@@ -186,20 +218,40 @@ class AbruptChangeEstimator:
         self._remember(delta, ~raised & ~alarm)
         return FaultEstimate(delta.copy(), change, self.loe.copy(), stat, self.suspected.copy())
 
+    def _forget(self, rows: np.ndarray) -> None:
+        """The vehicles ``rows`` (bool (N,)) start their baseline's history again."""
+        self._filled[rows] = 0
+        self._sum[rows] = 0.0
+        self._count[rows] = 0
+
     def _remember(self, delta: np.ndarray, calm: np.ndarray) -> None:
-        """Append delta of the calm vehicles to their history and update their baselines."""
+        """Append delta of the calm vehicles to their history and update their baselines: the mean of the
+        oldest ``window`` remembered samples (of the oldest max(1, k - delay) while k < delay + window have
+        been remembered), kept as a running sum (the window moves by one sample per call at most)."""
         rows = np.flatnonzero(calm)
         if rows.size == 0:
             return
-        size = self._delay + self._window
-        self._history[rows, self._head[rows]] = delta[rows]
-        self._head[rows] = (self._head[rows] + 1) % size
-        self._filled[rows] = np.minimum(self._filled[rows] + 1, size)
-        for r in rows:  # the oldest `window` of the remembered samples (all of them while it fills)
-            k = int(self._filled[r])
-            older = max(1, k - self._delay)
-            idx = (self._head[r] - k + np.arange(min(older, self._window))) % size
-            self.baseline[r] = self._history[r, idx].mean(axis=0)
+        size, window, delay = self._delay + self._window, self._window, self._delay
+        head, filled = self._head[rows], self._filled[rows]
+        full = filled == size
+        f_rows, f_head = rows[full], head[full]
+        # Full: the oldest sample (overwritten now) leaves the window, the one `window` after it enters.
+        self._sum[f_rows] += self._history[f_rows, (f_head + window) % size] - self._history[f_rows, f_head]
+        self._history[rows, head] = delta[rows]
+        # Filling: the window grows by the sample at offset m_old from the oldest when m grows.
+        g = ~full
+        g_rows, g_filled = rows[g], filled[g]
+        m_old = np.where(g_filled > 0, np.minimum(np.maximum(1, g_filled - delay), window), 0)
+        m_new = np.minimum(np.maximum(1, g_filled + 1 - delay), window)
+        grows = m_new > m_old
+        oldest = (head[g] - g_filled) % size
+        add_rows = g_rows[grows]
+        self._sum[add_rows] += self._history[add_rows, (oldest[grows] + m_old[grows]) % size]
+        self._count[g_rows] = m_new
+        self._count[f_rows] = window
+        self._head[rows] = (head + 1) % size
+        self._filled[rows] = np.minimum(filled + 1, size)
+        self.baseline[rows] = self._sum[rows] / self._count[rows, None]
 
     def _best_hypothesis(self, S: np.ndarray, change: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Index into HYPOTHESES and statistic (N,) of the best admissible hypothesis, and every hypothesis's

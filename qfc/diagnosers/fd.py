@@ -13,7 +13,8 @@
      estimate gamma_hat_i = f_hat_i / T_i (Ch. 3.7) with T_i averaged over the same window as the residuals
      (so both refer to the same interval), clipped to [0, 1]; where T_i < ``min_thrust`` the last estimate is
      held (f/T is meaningless near T = 0).
-Before ``start_time`` (take-off from the floor, observer convergence) nothing is raised.
+Before ``start_time`` s after the first pose (take-off from the floor, observer convergence; a companion started
+in flight waits as long) nothing is raised.
 
 ``residuals`` (:class:`ResidualMonitor`): steps 1-2 only, with no bounds; ``qfc calibrate`` flies it to
 measure the bounds (41).
@@ -74,10 +75,16 @@ class ResidualMonitor:
         self.residual_average = MovingAverage(n_vehicles, 4, window)
         self.thrust_average = MovingAverage(n_vehicles, 4, window)
         self.start_time = settings["start_time"]
+        self.first_t: float | None = None  # sim time of the first pose seen: start_time counts from it
 
     @classmethod
     def from_config(cls, s: Section, params: QBall2Params, n: int, dt: float) -> ResidualMonitor:
         return cls(params, n, dt, read_settings(s))
+
+    def reacquire(self, samples: int) -> None:
+        """After a gap in the poses: the residual observer starts again from the measurements, its residuals
+        (38) held over the window (qfc.observers.reacquire)."""
+        self.observer.hosm.reacquire(samples)
 
     def residuals(self, meas: Measurement, thrust: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         chi3 = self.observer.step(meas.position, meas.eta1, thrust, dt).copy()
@@ -136,7 +143,10 @@ class FaultDiagnoser(ResidualMonitor):
 
     def step(self, meas: Measurement, est: StateEstimate, expected_thrust: np.ndarray, dt: float) -> Diagnosis:
         chi3, mu = self.residuals(meas, expected_thrust, dt)
-        active = meas.t >= self.start_time
+        if self.first_t is None:
+            self.first_t = meas.t
+        # A companion started in flight (restarted) waits start_time too: its observers start from that pose.
+        active = meas.t - self.first_t >= self.start_time
         cc = np.cos(meas.eta1[:, 0]) * np.cos(meas.eta1[:, 1])
         sig = iso.sigma(mu, self.bounds)
         rho, lam = iso.rho_lambda(mu, sig, self.D, cc, self.p)

@@ -84,6 +84,10 @@ class FTSMO:
         transfer when it moves part of what they identified into the model input (a loss it accommodates)."""
         self.hosm.z3 = self.hosm.z3 + shift
 
+    def reacquire(self, samples: int) -> None:
+        """After a gap in the poses: start again from the measurements (qfc.observers.reacquire)."""
+        self.hosm.reacquire(samples)
+
     def estimate(self) -> StateEstimate:
         h = self.hosm
         return StateEstimate(h.z1[:, 0:3], h.z2[:, 0:3], h.z3[:, 0:3], h.z1[:, 3:6], h.z2[:, 3:6], h.z3[:, 3:6])

@@ -25,6 +25,7 @@ from qfc.config import Section
 from qfc.messages import Measurement, StateEstimate, Wrench
 from qfc.model import QBall2Params, g_xi, w_eta
 from qfc.observers.hosm import spow
+from qfc.observers.reacquire import SlopeWindow
 from qfc.registry import register
 
 THESIS_K_XI = ((5.7372, 5.7372, 5.7372), (20.1109, 20.1108, 20.1109))  # K^_xi1, K^_xi2 (2.4.4)
@@ -58,6 +59,7 @@ class GSTO:
         self._gravity = np.array([0.0, 0.0, params.g])
         self._damping = np.concatenate([params.Lambda_xi, params.Lambda_eta])
         self._zeros = np.zeros((n_vehicles, 3))
+        self._window = SlopeWindow()
 
     @classmethod
     def from_config(cls, s: Section, params: QBall2Params, n: int, dt: float) -> GSTO:
@@ -76,6 +78,10 @@ class GSTO:
             self.z1, self.z2 = y.copy(), np.zeros_like(y)
             self.initialized = True
             return self.estimate()
+        phase, slope = self._window.step(y, dt) if self._window.active else ("", None)
+        if phase == "anchor":
+            self.z1 = y.copy()
+            return self.estimate()
         u = np.empty_like(y)
         u[:, 0:3] = g_xi(meas.eta1) * (wrench.thrust / p.mass)[:, None] - self._gravity
         u[:, 3:6] = p.J_inv * wrench.torque + p.Xi * w_eta(self.z2[:, 3:6])
@@ -84,7 +90,14 @@ class GSTO:
         z1 = self.z1 + dt * (self.z2 + self.k1 * phi1(eps))
         self.z2 = self.z2 + dt * (u + self.k2 * phi2(eps))
         self.z1 = z1
+        if phase == "done":
+            self.z1, self.z2 = y.copy(), slope
         return self.estimate()
+
+    def reacquire(self, samples: int) -> None:
+        """After a gap in the poses: start again from the measurements (qfc.observers.reacquire)."""
+        if self.initialized:
+            self._window.start(samples)
 
     def shift_disturbance(self, shift: np.ndarray) -> None:
         """(25) identifies no disturbance: nothing to move (qfc.observers.ftsmo.FTSMO.shift_disturbance)."""

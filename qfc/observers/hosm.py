@@ -43,6 +43,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from qfc.observers.reacquire import SlopeWindow
+
 LEVANT_RECURSIVE = (3.0, 1.5, 1.1)  # lambda2, lambda1, lambda0 (thesis Ch. 3.8)
 DISCRETIZATIONS = ("euler", "implicit")
 
@@ -78,6 +80,15 @@ class SecondOrderDifferentiator:
         self.z2 = np.zeros((n_vehicles, channels))
         self.z3 = np.zeros((n_vehicles, channels))
         self.initialized = False
+        self._window = SlopeWindow()
+        self._held_z3: np.ndarray | None = None
+
+    def reacquire(self, samples: int) -> None:
+        """After a gap in the measurements: the next sample becomes z1, the slope of the ``samples`` after it z2;
+        z3 is held meanwhile (qfc.observers.reacquire)."""
+        if self.initialized:
+            self._window.start(samples)
+            self._held_z3 = self.z3.copy()
 
     def reset(self, y: np.ndarray) -> None:
         """Start at the measurement with zero derivatives."""
@@ -90,9 +101,28 @@ class SecondOrderDifferentiator:
         if not self.initialized:
             self.reset(y)
             return
+        if self._window.active:
+            self._reacquire_step(y, u, dt)
+            return
         if self.discretization == "implicit":
             self._step_implicit(y, u, dt)
             return
+        self._step_euler(y, u, dt)
+
+    def _reacquire_step(self, y: np.ndarray, u: np.ndarray | float, dt: float) -> None:
+        phase, slope = self._window.step(y, dt)
+        if phase == "anchor":
+            self.z1 = np.array(y, dtype=float)
+            return
+        if self.discretization == "implicit":
+            self._step_implicit(y, u, dt)
+        else:
+            self._step_euler(y, u, dt)
+        self.z3 = self._held_z3.copy()
+        if phase == "done":
+            self.z1, self.z2 = np.array(y, dtype=float), slope
+
+    def _step_euler(self, y: np.ndarray, u: np.ndarray | float, dt: float) -> None:
         e = y - self.z1
         abs_e = np.abs(e)
         sign_e = np.sign(e)

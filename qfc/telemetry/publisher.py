@@ -263,7 +263,7 @@ class CompanionTelemetry:
                                "nonfinite_outputs": int(self.stack.nonfinite_outputs),
                                "telemetry": self.queue.counters()}
         if c is not None:
-            lat = np.asarray(c.stats.latencies[-200:]) * 1e6
+            lat = c.stats.latencies.recent() * 1e6
             out.update(ticks=c.stats.ticks, missed_deadlines=c.stats.missed, skipped_poses=c.stats.skipped_poses,
                        latency_us={"last": float(lat[-1]) if len(lat) else None,
                                    "median": float(np.median(lat)) if len(lat) else None,

@@ -206,6 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_synth_parser(sub)
 
+    from qfc.studies.bench import add_bench_parser
+
+    add_bench_parser(sub)
     sub.add_parser("modules", help="list the module names configs can choose")
     add_ground_verbs(sub)
     check_numeric_options(parser)  # the verbs defined in other modules get the same checks
@@ -395,6 +398,12 @@ def cmd_synth(args) -> int:
     return run_synth(args)
 
 
+def cmd_bench(args) -> int:
+    from qfc.studies.bench import run_bench
+
+    return run_bench(args)
+
+
 def cmd_modules(args) -> int:
     from qfc import registry
 
@@ -408,7 +417,7 @@ def main(argv: list[str] | None = None) -> int:
     ground = getattr(args, "ground_handler", None)  # monitor, record, plot, router: qfc/telemetry/options.py
     handler = ground or {"sitl": cmd_sitl, "fly": cmd_fly, "demo": cmd_demo, "inject": cmd_inject, "land": cmd_land,
                "keygen": cmd_keygen, "modules": cmd_modules, "calibrate": cmd_calibrate, "report": cmd_report,
-               "synth": cmd_synth}[args.verb]
+               "synth": cmd_synth, "bench": cmd_bench}[args.verb]
     try:
         return handler(args)
     except ConfigError as exc:

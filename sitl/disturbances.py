@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from qfc.model import QBall2Params
+from sitl.noise import NormalStreams
 
 _W = (0.2, 0.3, 0.4, 2.0, 3.0, 4.0)  # omega_1..omega_6 of (74), rad/s
 
@@ -70,7 +71,7 @@ class FanGusts:
     def __init__(
         self,
         params: QBall2Params,
-        rng: np.random.Generator,
+        noise: NormalStreams,
         mean_speed: float = 3.0,
         min_speed: float = 2.0,
         max_speed: float = 4.0,
@@ -79,22 +80,24 @@ class FanGusts:
         azimuth_deg: float = 45.0,
         drag_gain: float = 1.0,
     ):
-        self.rng = rng
+        self.noise = noise  # width 1: one normal per vehicle and step
         self.mean = mean_speed
         self.lo, self.hi = min_speed, max_speed
         self.sigma, self.tau = sigma, tau
         az = np.deg2rad(azimuth_deg)
         self.direction = np.array([np.cos(az), np.sin(az), 0.0])
         self.gain = drag_gain * params.Lambda_xi
-        self.speed = mean_speed
+        self.speed = np.full(len(noise.generators), float(mean_speed))  # (N,) m/s
 
     def step(self, dt: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """(d_xi, d_eta) of the N = ``n`` vehicles over the next step, each in its own gusts."""
         a = np.exp(-dt / self.tau)
-        noise = self.sigma * np.sqrt(1.0 - a * a) * self.rng.standard_normal()
-        self.speed = float(np.clip(self.mean + a * (self.speed - self.mean) + noise, self.lo, self.hi))
-        d_xi = self.gain * self.direction * self.speed
-        return np.tile(d_xi, (n, 1)), np.zeros((n, 3))
+        noise = self.sigma * np.sqrt(1.0 - a * a) * self.noise.draw()[:, 0]
+        self.speed = np.clip(self.mean + a * (self.speed - self.mean) + noise, self.lo, self.hi)
+        d_xi = self.gain * self.direction * self.speed[:, None]
+        return d_xi, np.zeros((n, 3))
 
     @property
     def wind(self) -> np.ndarray:
-        return self.direction * self.speed
+        """(N, 3) wind velocity, m/s."""
+        return self.direction * self.speed[:, None]

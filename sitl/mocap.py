@@ -11,30 +11,40 @@ from collections import deque
 
 import numpy as np
 
+from sitl.noise import NormalStreams
+
 
 class MotionCapture:
     def __init__(
         self,
-        rng: np.random.Generator,
+        noise: NormalStreams | None,
         step: float,
         position_sigma: float = 0.0,
         attitude_sigma: float = 0.0,
         latency: float = 0.0,
     ):
-        self.rng = rng
+        """``noise``: the vehicles' streams, ``width`` = 3 per noisy quantity (position, then attitude)."""
+        self.noise = noise
         self.position_sigma = position_sigma
         self.attitude_sigma = attitude_sigma
         self.delay_steps = int(np.ceil(latency / step - 1e-9)) if latency > 0 else 0
         self._samples: deque[tuple[int, np.ndarray, np.ndarray]] = deque(maxlen=self.delay_steps + 2)
 
+    @staticmethod
+    def noise_width(position_sigma: float, attitude_sigma: float) -> int:
+        """Normals per vehicle and sample: 3 for a noisy position, 3 for a noisy attitude."""
+        return 3 * (position_sigma > 0) + 3 * (attitude_sigma > 0)
+
     def record(self, k: int, position: np.ndarray, eta1: np.ndarray) -> None:
         """The camera's noisy sample of the true pose ((N, 3), (N, 3)) at step k."""
         p = position.copy()
         e = eta1.copy()
-        if self.position_sigma > 0:
-            p = p + self.position_sigma * self.rng.standard_normal(p.shape)
-        if self.attitude_sigma > 0:
-            e = e + self.attitude_sigma * self.rng.standard_normal(e.shape)
+        if self.noise is not None and self.noise.width:
+            draw = self.noise.draw()
+            if self.position_sigma > 0:
+                p = p + self.position_sigma * draw[:, :3]
+            if self.attitude_sigma > 0:
+                e = e + self.attitude_sigma * draw[:, -3:]
         self._samples.append((k, p, e))
 
     def report(self, k: int) -> tuple[np.ndarray, np.ndarray]:

@@ -7,6 +7,7 @@ on the wire.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,9 @@ from sitl.disturbances import FanGusts, SinusoidDisturbance
 from sitl.dynamics import ETA1, ETA2, ROTORS, STATE_SIZE, XI1, XI2, QuadrotorDynamics
 from sitl.faults import FaultSchedule
 from sitl.mocap import MotionCapture
+from sitl.noise import NormalStreams
+
+GUST_STREAM, MOCAP_STREAM = 1, 2  # a vehicle's generators are seeded with [seed, stream]
 
 
 @dataclass
@@ -121,35 +125,44 @@ def plant_config(
 
 
 class Plant:
-    """One simulated vehicle (N = 1 on the wire; the arrays keep the vehicle axis)."""
+    """The simulated vehicles: one on the wire (``seeds`` left out: the config's seed), or a batch of N with one
+    seed each (qfc.studies.batch), every array with the leading vehicle axis. Vehicle i of a batch flies what a
+    single plant with seed ``seeds[i]`` flies: its own gusts and motion-capture noise (sitl.noise); the
+    deterministic parts (sinusoids (74), the fault schedule) are the config's for all."""
 
-    def __init__(self, cfg: PlantConfig):
+    def __init__(self, cfg: PlantConfig, seeds: Sequence[int] | None = None):
         self.cfg = cfg
         self.p = cfg.vehicle
-        self.rng = np.random.default_rng(cfg.seed)
+        self.seeds = [cfg.seed] if seeds is None else [int(s) for s in seeds]
+        n = self.n = len(self.seeds)
+        if n < 1:
+            raise ValueError("a plant needs at least one vehicle")
         self.dynamics = QuadrotorDynamics(self.p, cfg.rotor_bandwidth, cfg.ground, cfg.substeps, cfg.floor)
         self.sinusoids = (
             SinusoidDisturbance(cfg.sinusoids, cfg.sinusoid_scale, cfg.sinusoid_mirror)
             if cfg.sinusoids != "none" else None
         )
-        self.gusts = FanGusts(self.p, np.random.default_rng([cfg.seed, 1]), **cfg.gust_params) if cfg.gusts else None
+        self.gusts = FanGusts(self.p, NormalStreams(self.seeds, GUST_STREAM, 1), **cfg.gust_params) \
+            if cfg.gusts else None
+        width = MotionCapture.noise_width(cfg.position_sigma, cfg.attitude_sigma)
         self.mocap = MotionCapture(
-            np.random.default_rng([cfg.seed, 2]), cfg.step, cfg.position_sigma, cfg.attitude_sigma, cfg.latency
+            NormalStreams(self.seeds, MOCAP_STREAM, width) if width else None, cfg.step, cfg.position_sigma,
+            cfg.attitude_sigma, cfg.latency,
         )
         self.faults = FaultSchedule()
         for f in cfg.faults:
             self.faults.schedule(int(f["rotor"]), float(f["loe"]), float(f.get("at", 0.0)),
                                  None if f.get("until") is None else float(f["until"]))
-        self.state = np.zeros((1, STATE_SIZE))
-        self.state[0, XI1] = cfg.initial_position
-        self.state[0, 8] = cfg.initial_yaw
+        self.state = np.zeros((n, STATE_SIZE))
+        self.state[:, XI1] = cfg.initial_position
+        self.state[:, 8] = cfg.initial_yaw
         if cfg.rotor_bandwidth is not None and cfg.initial_position[2] > cfg.floor:  # in the air: rotors running
-            self.state[0, ROTORS] = self.p.hover_thrust
+            self.state[:, ROTORS] = self.p.hover_thrust
         self.k = 0
-        self.thrust_cmd = np.zeros((1, 4))
-        self.d_xi = np.zeros((1, 3))
-        self.d_eta = np.zeros((1, 3))
-        self.gamma = np.zeros((1, 4))
+        self.thrust_cmd = np.zeros((n, 4))
+        self.d_xi = np.zeros((n, 3))
+        self.d_eta = np.zeros((n, 3))
+        self.gamma = np.zeros((n, 4))
         self._update_inputs()
         self.mocap.record(0, self.state[:, XI1], self.state[:, ETA1])
 
@@ -158,19 +171,19 @@ class Plant:
         return self.k * self.cfg.step
 
     def _update_inputs(self) -> None:
-        t = self.t
-        d_xi = np.zeros((1, 3))
-        d_eta = np.zeros((1, 3))
+        t, n = self.t, self.n
+        d_xi = np.zeros((n, 3))
+        d_eta = np.zeros((n, 3))
         if self.sinusoids is not None:
-            a, b = self.sinusoids(t, 1)
+            a, b = self.sinusoids(t, n)
             d_xi += a
             d_eta += b
         if self.gusts is not None:
-            a, b = self.gusts.step(self.cfg.step, 1)
+            a, b = self.gusts.step(self.cfg.step, n)
             d_xi += a
             d_eta += b
         self.d_xi, self.d_eta = d_xi, d_eta
-        self.gamma = self.faults.gamma(t)[None, :]
+        self.gamma = np.broadcast_to(self.faults.gamma(t), (n, 4))
 
     def measurement(self, k: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Pose the companion receives at step k (default: now), ((N, 3) position, (N, 3) Euler angles).
@@ -190,21 +203,26 @@ class Plant:
         self.mocap.record(self.k, self.state[:, XI1], self.state[:, ETA1])
 
     def truth_row(self) -> np.ndarray:
-        """The log row of the current instant, in sitl.truthlog.COLUMNS order."""
-        s = self.state[0]
-        delivered = (1.0 - self.gamma[0]) * s[ROTORS]
+        """The log row of the current instant, in sitl.truthlog.COLUMNS order (vehicle 0)."""
+        return self.truth_rows()[0]
+
+    def truth_rows(self) -> np.ndarray:
+        """(N, len(COLUMNS)): every vehicle's log row of the current instant, in sitl.truthlog.COLUMNS order."""
+        s = self.state
+        delivered = (1.0 - self.gamma) * s[:, ROTORS]
         return np.concatenate(
             [
-                [self.t],
-                s[XI1],
-                s[XI2],
-                s[ETA1],
-                s[ETA2],
-                self.thrust_cmd[0],
+                np.full((self.n, 1), self.t),
+                s[:, XI1],
+                s[:, XI2],
+                s[:, ETA1],
+                s[:, ETA2],
+                self.thrust_cmd,
                 delivered,
-                self.gamma[0],
-                self.d_xi[0],
-                self.d_eta[0],
-                [float(self.dynamics.contact(self.state)[0])],
-            ]
+                self.gamma,
+                self.d_xi,
+                self.d_eta,
+                self.dynamics.contact(self.state).astype(float)[:, None],
+            ],
+            axis=1,
         )

@@ -16,13 +16,14 @@ import numpy as np
 
 
 class MovingAverage:
-    """Mean over the last ``window`` samples, per vehicle and channel: state is a ring buffer (N, window, m)."""
+    """Mean over the last ``window`` samples, per vehicle and channel: state is a ring buffer (window, N, m)
+    (sample-major, so that a step writes one contiguous block whatever N)."""
 
     def __init__(self, n_vehicles: int, channels: int, window: int):
         if window < 1:
             raise ValueError(f"window must be >= 1 sample, got {window}")
         self.window = window
-        self.buffer = np.zeros((n_vehicles, window, channels))
+        self.buffer = np.zeros((window, n_vehicles, channels))
         self.total = np.zeros((n_vehicles, channels))
         self.count = 0  # samples received so far
         self.value = np.zeros((n_vehicles, channels))
@@ -33,11 +34,11 @@ class MovingAverage:
 
     def step(self, x: np.ndarray) -> np.ndarray:
         i = self.count % self.window
-        self.total += x - self.buffer[:, i]
-        self.buffer[:, i] = x
+        self.total += x - self.buffer[i]
+        self.buffer[i] = x
         self.count += 1
         if i == self.window - 1:  # once per window: exact sum, so rounding errors do not accumulate
-            self.total = self.buffer.sum(axis=1)
+            self.total = self.buffer.sum(axis=0)
         self.value = self.total / min(self.count, self.window)
         return self.value
 
@@ -72,14 +73,14 @@ class Trend:
         if samples < 1:
             raise ValueError(f"trend horizon must be >= 1 sample, got {samples}")
         self.samples = samples
-        self.buffer = np.zeros((n_vehicles, samples, channels))
+        self.buffer = np.zeros((samples, n_vehicles, channels))  # sample-major, as MovingAverage's
         self.count = 0
 
     def step(self, x: np.ndarray) -> np.ndarray:
         i = self.count % self.samples
         if self.count == 0:
-            self.buffer[:] = x[:, None, :]
-        change = x - self.buffer[:, i]
-        self.buffer[:, i] = x
+            self.buffer[:] = x[None, :, :]
+        change = x - self.buffer[i]
+        self.buffer[i] = x
         self.count += 1
         return change

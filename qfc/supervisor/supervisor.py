@@ -229,9 +229,10 @@ class Supervisor:
             self._begin_landing(np.flatnonzero(flying), t, meas, f"landing commanded ({requests[-1]})")
         self._check_touchdown(t, est)
         # Mode of the vehicles still flying.
-        for v in np.flatnonzero(self.modes < EMERGENCY_LANDING):
-            if self.failed[v]:
-                continue
+        accommodated_any = (self.loe > 0).any(axis=1)
+        steady = (self.modes < EMERGENCY_LANDING) & (self.failed == 0)
+        changing = steady & np.where(accommodated_any, self.modes == NOMINAL, self.modes == ACCOMMODATING)
+        for v in np.flatnonzero(changing):  # only the vehicles whose mode changes (a loop over all was slow)
             accommodated = np.flatnonzero(self.loe[v] > 0)
             if accommodated.size and self.modes[v] == NOMINAL:
                 i = int(np.argmax(self.loe[v] if target[v].max() <= 0 else target[v]))

@@ -127,6 +127,24 @@ def decode_pose(msg: mavlink2.MAVLink_message) -> Pose | None:
     return Pose(int(msg.time_usec), frames.position_from_ned(np.array([p_ned], dtype=float))[0], eta1)
 
 
+def quantized_pose(position: np.ndarray, eta1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What the companion decodes from ATT_POS_MOCAP for thesis-frame poses ((N, 3), (N, 3)), without packing:
+    the NED position and the quaternion as the message's float32 fields, the quaternion normalized and turned
+    back into Euler angles as :func:`decode_pose` does. The batch flights' stand-in for the codec
+    (qfc.studies.batch): for one vehicle, bit for bit what a packed and parsed message gives."""
+    p_ned = frames.position_to_ned(position).astype(np.float32).astype(float)
+    q = frames.euler_to_quaternion_ned(eta1).astype(np.float32).astype(float)
+    norm = np.sqrt(q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2] + q[:, 3] * q[:, 3])
+    return frames.position_from_ned(p_ned), frames.quaternion_ned_to_euler(q / norm[:, None])
+
+
+def quantized_thrust(thrust: np.ndarray, t_max: float) -> np.ndarray:
+    """The thrusts (N, 4) the plant flies for the companion's ``thrust``: T / T_max clipped to [0, 1] as the
+    companion sends it, a float32 control as HIL_ACTUATOR_CONTROLS carries it, times T_max."""
+    fraction = np.minimum(np.maximum(thrust / t_max, 0.0), 1.0)
+    return fraction.astype(np.float32).astype(float) * t_max
+
+
 def actuator_message(
     time_usec: int, thrust_fraction: np.ndarray, armed: bool, lockstep: bool
 ) -> mavlink2.MAVLink_message:

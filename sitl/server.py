@@ -10,7 +10,9 @@ whose system_status is wire.FLIGHT_OVER_STATUS.
 
 The companion is bound once per flight (:class:`CommandGate`): the first valid, fresh HIL_ACTUATOR_CONTROLS
 (signed, with a key) from system id 1 fixes the address poses go to and the only address commands are taken
-from. Ground stations (:class:`GroundStations`) get a HEARTBEAT a second while they talk to the plant; a full
+from. With a key, and only then, a restarted companion (a new address) takes over once the bound one has sent
+no command for longer than ``command_timeout``: it is gone, not racing; without a key nobody else ever does.
+Ground stations (:class:`GroundStations`) get a HEARTBEAT a second while they talk to the plant; a full
 parameter list goes to each at most once a second (:class:`RequestLimiter`).
 
 Fault injection (answered to whoever sent it):
@@ -65,31 +67,84 @@ class CommandGate:
     sent. The first command that gets through binds its sender. A refused command is counted by reason in
     ``counters`` (unbound_sender, nonfinite, out_of_range, future) and changes nothing: no binding, no clock.
     Malformed, unsigned and wrong-system-id datagrams never get here (wire.Endpoint drops them).
+
+    Re-binding (a companion restarted after a crash comes from a new port): only when the plant is ``signed``
+    (the endpoint let through nothing but frames signed with the flight's key, so the new sender holds the key)
+    and the bound companion has had no command admitted for longer than ``silence`` s (the plant's command
+    timeout: it is gone, its rotors already spun down, not merely racing a second process). Then a command
+    that passes every other check binds its sender instead (counted in ``rebinds``). Unsigned, a new sender is
+    never bound: any local process could take the vehicle. Each refused sender is named once (``say``), with
+    the reason, not per datagram (at most MAX_REFUSAL_NOTES senders a flight).
     """
 
-    def __init__(self, counters: wire.WireCounters):
+    MAX_REFUSAL_NOTES = 4
+
+    def __init__(self, counters: wire.WireCounters, signed: bool = False, silence: float = 0.1,
+                 clock: Callable[[], float] = time.monotonic, say: Callable[[str], None] | None = None):
         self.counters = counters
+        self.signed = signed
+        self.silence = silence
+        self.clock = clock
+        self.say = say
         self.companion: tuple[str, int] | None = None
         self.newest_pose_usec: int | None = None
+        self.last_admitted: float | None = None  # clock time of the bound companion's newest admitted command
+        self.rebinds = 0
+        self.noted: set[tuple[str, int]] = set()  # refused senders already named
 
     def pose_sent(self, time_usec: int) -> None:
         if self.newest_pose_usec is None or time_usec > self.newest_pose_usec:
             self.newest_pose_usec = time_usec
 
+    def silent_for(self) -> float:
+        """Seconds since the bound companion's newest admitted command (inf before one is bound)."""
+        return np.inf if self.last_admitted is None else self.clock() - self.last_admitted
+
     def admit(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> wire.ActuatorCommand | None:
         """The command ``msg`` from ``addr`` if the plant may act on it, else None (counted)."""
-        reason = "unbound_sender" if self.companion is not None and addr != self.companion else \
-            wire.actuator_refusal(msg)
+        other = self.companion is not None and addr != self.companion
+        takeover = other and self.signed and self.silent_for() > self.silence
+        reason = "unbound_sender" if other and not takeover else wire.actuator_refusal(msg)
         cmd = wire.decode_actuators(msg) if reason is None else None
         if cmd is not None and not wire.is_hello(cmd) and \
                 (self.newest_pose_usec is None or cmd.time_usec > self.newest_pose_usec):
             reason, cmd = "future", None
         if cmd is None:
             self.counters[reason] += 1
+            if reason == "unbound_sender":
+                self._note_refusal(addr)
             return None
-        if self.companion is None:
+        if takeover:
+            previous, silent = self.companion, self.silent_for()
+            self.rebinds += 1
+            self._tell(f"companion re-bound: {_fmt(previous)} -> {_fmt(addr)} (signed; {_fmt(previous)} sent no "
+                       f"command for {silent:.3f} s)")
+        if self.companion is None or takeover:
             self.companion = addr
+        self.last_admitted = self.clock()
         return cmd
+
+    def _note_refusal(self, addr: tuple[str, int]) -> None:
+        if addr in self.noted or len(self.noted) >= self.MAX_REFUSAL_NOTES:
+            return
+        self.noted.add(addr)
+        bound = _fmt(self.companion)
+        if not self.signed:
+            why = (f"the plant is bound to {bound} and never re-binds without a signing key (any local process "
+                   "could take the vehicle); run the plant and its companions with --key to let a restarted "
+                   "companion take over")
+        else:
+            why = (f"the bound companion {bound} is still commanding (last {self.silent_for():.3f} s ago); a signed "
+                   f"companion takes over only after {self.silence:g} s without one")
+        self._tell(f"refusing commands from {_fmt(addr)}: {why} (counted as unbound_sender; said once)")
+
+    def _tell(self, text: str) -> None:
+        if self.say is not None:
+            self.say(text)
+
+
+def _fmt(addr: tuple[str, int] | None) -> str:
+    return "none" if addr is None else f"{addr[0]}:{addr[1]}"
 
 
 class GroundStations:
@@ -164,7 +219,8 @@ class PlantServer:
             expected={"HIL_ACTUATOR_CONTROLS": wire.COMPANION_SYSID},
             signing=signing,
         )
-        self.gate = CommandGate(self.endpoint.counters)
+        self.gate = CommandGate(self.endpoint.counters, signed=signing is not None, silence=cfg.command_timeout,
+                                say=self.note)
         self.ground = GroundStations()
         self.param_lists = RequestLimiter()
         try:
@@ -188,6 +244,11 @@ class PlantServer:
     # ---------------------------------------------------------------- messages
     def say(self, text: str, severity: int = mavlink2.MAV_SEVERITY_INFO, addr=None) -> None:
         self.endpoint.send(mavlink2.MAVLink_statustext_message(severity, text[:50].encode()), addr)
+        if self.verbose:
+            print(f"[sitl t={self.plant.t:8.3f}] {text}", flush=True)
+
+    def note(self, text: str) -> None:
+        """A line in the plant's log only (nothing goes on the wire)."""
         if self.verbose:
             print(f"[sitl t={self.plant.t:8.3f}] {text}", flush=True)
 
@@ -487,8 +548,8 @@ class PlantServer:
             self.log.close()
             self.endpoint.close()
         if self.verbose:
-            companion = "none" if self.gate.companion is None else f"{self.gate.companion[0]}:{self.gate.companion[1]}"
             print(f"[sitl] {self.steps} steps to t={self.plant.t:.3f} s; truth log {self.log.path} "
-                  f"({self.log.rows_written} rows); companion {companion}; wire: {self.endpoint.counters.summary()} "
-                  f"stale_answers={self.stale} stalls={self.stalls}", flush=True)
+                  f"({self.log.rows_written} rows); companion {_fmt(self.gate.companion)}; wire: "
+                  f"{self.endpoint.counters.summary()} stale_answers={self.stale} stalls={self.stalls} "
+                  f"rebinds={self.gate.rebinds}", flush=True)
         return rc

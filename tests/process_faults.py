@@ -1,7 +1,9 @@
-"""Process and link faults of a real-time flight, for tests/test_failsafe.py and tools/failsafe_check.py.
+"""Process and link faults of a real-time flight, for tests/test_failsafe.py, tests/test_process_restart.py and
+tools/failsafe_check.py.
 
 A real-time hover of the real plant (`qfc sitl --realtime`) and companion (`qfc fly --realtime`) on loopback;
-faults: a stall of either process (SIGSTOP, then SIGCONT), kill -9 of the plant, and a pose dropout with both
+faults: a stall of either process (SIGSTOP, then SIGCONT), kill -9 of the plant, kill -9 of the companion and a
+new one started with the same arguments (:meth:`RealtimeHover.restart_companion`), and a pose dropout with both
 processes running (:class:`PoseRelay` between them drops the plant's ATT_POS_MOCAP for a while). Numbers come
 from the plant's ground-truth log and the companion's output.
 """
@@ -120,7 +122,28 @@ class RealtimeHover:
     log: Path
     started: float  # monotonic time the plant started its clock (its "listening" line)
     relay: PoseRelay | None = None
-    children: list[Child] = field(default_factory=list)
+    children: list[Child] = field(default_factory=list)  # companions killed by restart_companion (first), spares
+    fly_command: list[str] = field(default_factory=list)  # the companion's `qfc` arguments
+    echo: bool = False
+
+    def spare_companion(self) -> Child:
+        """Start another companion with the same arguments now (a warm standby: it says hello to the plant and
+        is refused while the bound one commands); give it to :meth:`restart_companion`. Stopped by ``stop()``."""
+        spare = Child(self.fly_command, "[fly2] " if self.echo else "", self.echo)
+        self.children.append(spare)
+        return spare
+
+    def restart_companion(self, spare: Child | None = None) -> float:
+        """kill -9 the companion, reap it, and start a new one with the same arguments at once (or let ``spare``,
+        from :meth:`spare_companion`, go on): it becomes ``fly``, the old one goes to ``children``. Returns the
+        sim time of the kill."""
+        t_kill = self.sim_time()
+        os.kill(self.fly.proc.pid, signal.SIGKILL)
+        self.fly.wait(10)
+        killed, self.fly = self.fly, spare if spare is not None else self.spare_companion()
+        self.children.remove(self.fly)
+        self.children.insert(0, killed)
+        return t_kill
 
     def sim_time(self) -> float:
         """About the plant's sim time now (it steps on the wall clock from its start)."""
@@ -135,30 +158,33 @@ class RealtimeHover:
         return self.plant.wait(timeout), self.fly.wait(timeout)
 
     def stop(self) -> None:
-        for child in (self.fly, self.plant):
+        for child in (self.fly, *self.children, self.plant):
             child.stop()
         if self.relay is not None:
             self.relay.close()
 
 
 def start_realtime_hover(log: Path, duration: float, relay: bool = False, fly_args: tuple[str, ...] = (),
-                         echo: bool = False, scenario: str = "hover", realtime: bool = True) -> RealtimeHover:
+                         echo: bool = False, scenario: str = "hover", realtime: bool = True,
+                         plant_args: tuple[str, ...] = ()) -> RealtimeHover:
     """Start the plant and the companion of a real-time hover of ``duration`` s (``stop()`` them in any case);
-    ``scenario``: the hover scenario or one based on it; ``realtime=False``: the same in lockstep."""
+    ``scenario``: the hover scenario or one based on it; ``realtime=False``: the same in lockstep;
+    ``plant_args`` / ``fly_args``: more arguments of `qfc sitl` / `qfc fly` (a key, telemetry)."""
     common = [*(["--realtime"] if realtime else []), "--scenario", scenario, "--duration", str(duration)]
-    plant, port = start_plant([*common, "--log", str(log)], echo=echo)
+    plant, port = start_plant([*common, "--log", str(log), *plant_args], echo=echo)
     started = time.monotonic()
     the_relay = None
     try:
         the_relay = PoseRelay(port) if relay else None
         target = the_relay.port if the_relay is not None else port
-        fly = Child(["fly", *common, "--plant", f"{LOOPBACK}:{target}", *fly_args], "[fly] " if echo else "", echo)
+        fly_command = ["fly", *common, "--plant", f"{LOOPBACK}:{target}", *fly_args]
+        fly = Child(fly_command, "[fly] " if echo else "", echo)
     except BaseException:
         plant.stop()
         if the_relay is not None:
             the_relay.close()
         raise
-    return RealtimeHover(plant, fly, log, started, the_relay)
+    return RealtimeHover(plant, fly, log, started, the_relay, fly_command=fly_command, echo=echo)
 
 
 def mode_lines(fly: Child) -> list[tuple[float, str, str]]:

@@ -17,6 +17,7 @@ from qfc.telemetry.keys import check_vehicle
 
 DEFAULT_COMPANION_ENDPOINT = "tcp/127.0.0.1:7450"
 ROLES = ("companion", "plant", "ground")
+RETRY = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}  # connect/retry of every session
 MODES = ("peer", "client")
 
 
@@ -38,10 +39,11 @@ class SessionSettings:
                                                          else self.listen))
         conf.insert_json5("connect/endpoints", json.dumps(self.connect))
         conf.insert_json5("scouting/multicast/enabled", "false")
-        if not router and self.mode == "peer":
-            # Keep trying the endpoints in the background (the other side may start later), and soon.
-            conf.insert_json5("connect/retry", json.dumps(
-                {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}))
+        if not router:
+            # Keep trying the endpoints in the background (the other side may start later, or come back), and
+            # soon: a peer's links, and a client's router after it went away (zenoh's default for clients backs
+            # off to 4 s: a restarted router got samples again up to 4 s after it was listening).
+            conf.insert_json5("connect/retry", json.dumps(RETRY))
         return conf
 
 

@@ -218,4 +218,5 @@ class GcsView:
 
     def summary(self) -> str:
         return (f"GCS view {self.address[0]}:{self.address[1]} clients={len(self._destinations())} "
-                + " ".join(f"{k}={v}" for k, v in self.sent.items()) + f" dropped={self.queue.dropped}")
+                + " ".join(f"{k}={v}" for k, v in self.sent.items()) + f" dropped={self.queue.dropped}"
+                + f"; wire: {self.endpoint.counters.summary()}")

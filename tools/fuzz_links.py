@@ -483,6 +483,10 @@ class FlightResult:
                   if k == "coasted"})
         return c
 
+    def gcs_counters(self) -> dict[str, int]:
+        """The GCS view's wire counters (its exit line `[fly] GCS view ...; wire: ...`)."""
+        return counters(summary_line(self.fly_lines, "[fly] GCS view").split("wire:", 1)[-1])
+
     def missed_deadlines(self) -> int | None:
         c = counters(summary_line(self.fly_lines, "missed_deadlines="))
         return c.get("missed_deadlines")
@@ -769,7 +773,8 @@ def rows_of(result: FlightResult, clean: FlightResult, t_max: float, realtime: b
     missed = f"{result.missed_deadlines()} vs {clean.missed_deadlines()}"
     rows = []
     for port, dc, c0 in (("plant", result.plant_counters(), clean.plant_counters()),
-                         ("pose", result.fly_counters(), clean.fly_counters()), ("gcs", None, None)):
+                         ("pose", result.fly_counters(), clean.fly_counters()),
+                         ("gcs", result.gcs_counters(), clean.gcs_counters())):
         d = delta(dc, c0) if dc is not None else {}
         dropped = (sum(d.get(k, 0) for k in WIRE_REASONS) + result.kernel_drops.get(port, 0)
                    if dc is not None else None)
@@ -778,8 +783,6 @@ def rows_of(result: FlightResult, clean: FlightResult, t_max: float, realtime: b
             notes.append(f"{result.spoofed[port]} from the peer's address")
         if result.family == "replay":
             notes.append(f"captured {result.captured}")
-        if port == "gcs":
-            notes.append("GCS view prints no counters")
         rows.append(Row(mode, result.family, port, result.sent.get(port, 0), result.kernel_drops.get(port, 0), d,
                         dropped, crash, thrust, ratio, missed, changed, ", ".join(notes)))
     return rows

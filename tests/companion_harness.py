@@ -20,7 +20,9 @@ from qfc.wire.mavlink import mavlink2
 from sitl.plant import Plant, load_vehicle, plant_config
 from sitl.truthlog import COLUMNS
 
-# tamper(k, time_usec, the plant's pose message) -> the messages the companion gets at step k, in order
+# tamper(k, time_usec, the plant's pose message) -> the messages the companion gets at step k, in order; in real
+# time [] is a step without a pose (the loop runs: its failsafe ticks) and None a step the companion process did
+# not run at all (it was stopped)
 Tamper = Callable[[int, int, mavlink2.MAVLink_message], list[mavlink2.MAVLink_message]]
 
 
@@ -86,10 +88,14 @@ def fly_harness(scenario: str, duration: float, peer_port: int, tamper: Tamper |
             stamp = int(round(plant.t * 1e6))
             msg = wire_pose(stamp, position[0], eta1[0])
             first = len(sent)
-            for m in (tamper(k, stamp, msg) if tamper is not None else [msg]):
+            given = tamper(k, stamp, msg) if tamper is not None else [msg]
+            for m in given or []:
                 companion.tick(m, stamp * 1e-6)
-            answer = next((a for a in sent[first:] if a.get_type() == "HIL_ACTUATOR_CONTROLS"
-                           and a.time_usec == stamp and a.mode & wire.ARMED_FLAG), None)
+            if not lockstep and given is not None:  # the loop ran (None: the companion process was stopped)
+                companion.failsafe_tick(stamp * 1e-6)
+            armed = [a for a in sent[first:] if a.get_type() == "HIL_ACTUATOR_CONTROLS" and a.mode & wire.ARMED_FLAG
+                     and (a.time_usec == stamp or not lockstep)]  # real time: the newest command is flown
+            answer = armed[-1] if armed else None
             if answer is None:
                 unanswered.append(stamp)
                 if command_timeout is not None and stamp - last_answer > command_timeout * 1e6:

@@ -32,7 +32,7 @@ def stalled_hover(seconds: float, duration: float = 16.0, scenario: str = "hover
     """The hover with the companion seeing no pose for ``seconds`` from STALL_AT on (it was stopped)."""
     first, count = int(round(STALL_AT / PERIOD)), int(round(seconds / PERIOD))
     return fly_harness(scenario, duration, free_udp_port(), lockstep=False, command_timeout=ESC_TIMEOUT,
-                       tamper=lambda k, stamp, msg: [] if first <= k < first + count else [msg])
+                       tamper=lambda k, stamp, msg: None if first <= k < first + count else [msg])
 
 
 def modes(flight) -> list[str]:
@@ -105,6 +105,10 @@ def test_slope_window_phases():
     assert w.step(np.array([2.0]), 0.1)[0] == "window"
     phase, slope = w.step(np.array([3.0]), 0.1)
     assert phase == "done" and slope == pytest.approx([10.0]) and not w.active
+    w.start(2)  # steps whose stamps hardly moved (clamped to 1e-5 s): no slope, the derivative is kept
+    w.step(np.array([1.0]), 1e-5)
+    w.step(np.array([2.0]), 1e-5)
+    assert w.step(np.array([3.0]), 1e-5) == ("done", None)
 
 
 def test_settle_limit_is_checked():

@@ -170,7 +170,9 @@ class AbruptChangeEstimator:
         if phase:  # inside the window: delta held
             x[:, :, 2] = self._held_delta
         if phase == "done":
-            x[:, :, 0], x[:, :, 1] = y, slope
+            x[:, :, 0] = y
+            if slope is not None:
+                x[:, :, 1] = slope
         return x[:, :, 2], zeta
 
     def reacquire(self, samples: int) -> None:

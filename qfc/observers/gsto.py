@@ -91,7 +91,9 @@ class GSTO:
         self.z2 = self.z2 + dt * (u + self.k2 * phi2(eps))
         self.z1 = z1
         if phase == "done":
-            self.z1, self.z2 = y.copy(), slope
+            self.z1 = y.copy()
+            if slope is not None:
+                self.z2 = slope
         return self.estimate()
 
     def reacquire(self, samples: int) -> None:

@@ -120,7 +120,9 @@ class SecondOrderDifferentiator:
             self._step_euler(y, u, dt)
         self.z3 = self._held_z3.copy()
         if phase == "done":
-            self.z1, self.z2 = np.array(y, dtype=float), slope
+            self.z1 = np.array(y, dtype=float)
+            if slope is not None:
+                self.z2 = slope
 
     def _step_euler(self, y: np.ndarray, u: np.ndarray | float, dt: float) -> None:
         e = y - self.z1

@@ -24,6 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 REACQUIRE_WINDOW = 0.02  # s of measurements whose slope re-seeds a derivative estimate after a gap
+MIN_SPAN = 0.005  # s: a window shorter than this gives no slope (the derivative estimate is kept)
 
 
 class SlopeWindow:
@@ -54,4 +55,6 @@ class SlopeWindow:
         if self.left > 1:
             return "window", None
         self.left = 0
-        return "done", (np.asarray(y, dtype=float) - self.anchor) / max(self.span, 1e-9)
+        if self.span < MIN_SPAN:  # stamps that hardly moved (clamped steps): no slope to trust
+            return "done", None
+        return "done", (np.asarray(y, dtype=float) - self.anchor) / self.span

@@ -133,12 +133,12 @@ def test_fan_gusts_blow_2_to_4_m_s_along_the_diagonal(params):
     p = Plant(plant_config("realistic", {"disturbances": {"gusts": True}, "plant": {"seed": 7}}))
     for _ in range(10):  # what the plant applies is the gust force of its step
         p.step(np.zeros((1, 4)))
-        np.testing.assert_allclose(p.d_xi[0], params.Lambda_xi * p.gusts.wind, rtol=1e-12)
+        np.testing.assert_allclose(p.d_xi[0], params.Lambda_xi * p.gusts.wind[0], rtol=1e-12)
         assert np.all(p.d_eta == 0.0)
     speeds, forces = [], []
     for _ in range(30000):  # 60 s of the gust process the plant uses
         d_xi, _ = p.gusts.step(STEP, 1)
-        speeds.append(p.gusts.speed)
+        speeds.append(p.gusts.speed[0])
         forces.append(d_xi[0])
     speeds, forces = np.array(speeds), np.array(forces)
     assert speeds.min() >= 2.0 and speeds.max() <= 4.0

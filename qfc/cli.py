@@ -65,8 +65,20 @@ def _add_key(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-key", action="store_true", help=f"unsigned even if ${KEY_ENV} is set")
 
 
-def build_parser() -> argparse.ArgumentParser:
+# Verbs whose sub-parsers live in modules that import the whole stack (scipy, the supervisor, cvxpy): built only
+# when the command line names one of them, so that `qfc inject` on a flying machine does not spend 0.5 s of CPU
+# importing what it never uses.
+HEAVY_VERBS = {"report": "evaluation reports (sub-commands)", "synth": "synthesize controller gains",
+               "bench": "speed benchmarks (sub-commands)"}
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The whole command line; with ``argv`` given and naming a verb other than HEAVY_VERBS those verbs get a
+    placeholder (their help line only)."""
     from qfc.telemetry.options import add_ground_verbs, add_telemetry_options
+
+    verb = next((a for a in argv if not a.startswith("-")), None) if argv is not None else None
+    light = verb is not None and verb not in HEAVY_VERBS
 
     parser = OneLineParser(
         prog="qfc",
@@ -195,20 +207,22 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--jobs", type=COUNT, default=1, help="flights in parallel (default 1)")
     q.add_argument("--out", type=Path, help="folder for the PNG figures (default runs/fd-<scenario>-<time>)")
     q.add_argument("--no-plots", action="store_true", help="print the tables only")
-    from qfc.controllers.compare import add_compare_parser
-    from qfc.studies.fac import add_fac_parser
-    from qfc.studies.ftc import add_ftc_parser
+    if light:
+        for name, text in HEAVY_VERBS.items():
+            if name != "report":
+                sub.add_parser(name, help=text)
+    else:
+        from qfc.controllers.aem_synthesis import add_synth_parser
+        from qfc.controllers.compare import add_compare_parser
+        from qfc.studies.bench import add_bench_parser
+        from qfc.studies.fac import add_fac_parser
+        from qfc.studies.ftc import add_ftc_parser
 
-    add_compare_parser(rsub)
-    add_fac_parser(rsub)
-    add_ftc_parser(rsub)
-    from qfc.controllers.aem_synthesis import add_synth_parser
-
-    add_synth_parser(sub)
-
-    from qfc.studies.bench import add_bench_parser
-
-    add_bench_parser(sub)
+        add_compare_parser(rsub)
+        add_fac_parser(rsub)
+        add_ftc_parser(rsub)
+        add_synth_parser(sub)
+        add_bench_parser(sub)
     sub.add_parser("modules", help="list the module names configs can choose")
     add_ground_verbs(sub)
     check_numeric_options(parser)  # the verbs defined in other modules get the same checks
@@ -413,7 +427,8 @@ def cmd_modules(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser(argv).parse_args(argv)
     ground = getattr(args, "ground_handler", None)  # monitor, record, plot, router: qfc/telemetry/options.py
     handler = ground or {"sitl": cmd_sitl, "fly": cmd_fly, "demo": cmd_demo, "inject": cmd_inject, "land": cmd_land,
                "keygen": cmd_keygen, "modules": cmd_modules, "calibrate": cmd_calibrate, "report": cmd_report,

@@ -151,3 +151,13 @@ def test_plant_without_a_companion_and_companion_without_a_plant_give_up_clearly
                      timeout=30)
     assert result.returncode == 2, result.stdout + result.stderr
     assert f"no pose from the plant at 127.0.0.1:{port}" in result.stdout and "qfc sitl" in result.stdout
+
+
+def test_light_verbs_do_not_import_the_whole_stack():
+    """`qfc inject` on a flying machine spent ~0.5 s of CPU importing scipy, the supervisor and the report
+    modules only to build their sub-parsers; a command line naming a light verb builds placeholders for them."""
+    code = ("import sys; from qfc.cli import build_parser; build_parser(['inject', 'clear']); "
+            "print(sorted(m for m in ('scipy', 'qfc.supervisor.supervisor', 'qfc.studies.ftc', 'cvxpy') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", out.stdout + out.stderr

@@ -188,11 +188,7 @@ class FlightStack:
                 self.observer.shift_disturbance(shift)
                 est = self.observer.estimate()
         att = self.position.step(ref, est, meas, dt)
-        torque = self.attitude.step(att, est, meas, dt)
-        if sup is not None:
-            torque = sup.constrain(torque)  # Algorithm 3 where a rotor has failed
-        wrench = Wrench(att.thrust, torque)
-        rotors = self.allocation.step(wrench) if sup is None else sup.allocate(self.allocation, wrench, meas.t)
+        wrench, rotors = self._allocate(att, est, meas, dt)
         if thrust_scale is not None:
             rotors.thrust *= thrust_scale
         self._guard(rotors)
@@ -232,16 +228,24 @@ class FlightStack:
         self.freeze_fault_picture(np.inf)
         est = self.observer.step(meas, self.applied, dt)
         ref, att = law.references(t, est)
+        wrench, rotors = self._allocate(att, est, meas, dt)
+        sup = self.supervisor
+        rotors.thrust *= law.thrust_scale(t)
+        self._guard(rotors)
+        self._deliver(rotors, sup.loe if sup is not None else None)
+        return TickRecord(meas, ref, est, att, wrench, rotors)
+
+    def _allocate(self, att: AttitudeReference, est: StateEstimate, meas: Measurement,
+                  dt: float) -> tuple[Wrench, RotorThrusts]:
+        """Attitude law, the supervisor's constraint (Algorithm 3 where a rotor has failed) and allocation (on
+        the rotors left, where one is given up)."""
         torque = self.attitude.step(att, est, meas, dt)
         sup = self.supervisor
         if sup is not None:
             torque = sup.constrain(torque)
         wrench = Wrench(att.thrust, torque)
-        rotors = self.allocation.step(wrench) if sup is None else sup.allocate(self.allocation, wrench, t)
-        rotors.thrust *= law.thrust_scale(t)
-        self._guard(rotors)
-        self._deliver(rotors, sup.loe if sup is not None else None)
-        return TickRecord(meas, ref, est, att, wrench, rotors)
+        rotors = self.allocation.step(wrench) if sup is None else sup.allocate(self.allocation, wrench, meas.t)
+        return wrench, rotors
 
     def freeze_fault_picture(self, until: float, limit: float | None = None) -> None:
         """Until sim time ``until`` the supervisor acts on the diagnosis and fast estimate it had last, not on
@@ -515,11 +519,15 @@ class Companion:
         for a later pose). Without this one lost pose stops the flight (the plant waits for ever)."""
         newest = self.recent_answers[next(reversed(self.recent_answers))]
         answer = wire.actuator_message(time_usec, np.asarray(newest.controls[:4], float), True, self.lockstep)
+        self._keep_answer(time_usec, answer)
+        self.late_answers += 1
+        self.endpoint.send(answer)
+
+    def _keep_answer(self, time_usec: int, answer: mavlink2.MAVLink_message) -> None:
+        """Remember the answer to pose ``time_usec`` for a resend (the last RESEND_WINDOW)."""
         self.recent_answers[time_usec] = answer
         if len(self.recent_answers) > RESEND_WINDOW:
             del self.recent_answers[next(iter(self.recent_answers))]
-        self.late_answers += 1
-        self.endpoint.send(answer)
 
     def _lost_for(self, time_usec: int, received: float) -> float:
         """How long no pose has been accepted: sim time in lockstep (the plant's clock), wall time in real time."""
@@ -572,9 +580,7 @@ class Companion:
         fraction = np.minimum(np.maximum(record.rotors.thrust[0] / self.stack.p.T_max, 0.0), 1.0)
         answer = wire.actuator_message(time_usec, fraction, True, self.lockstep)
         if from_pose:
-            self.recent_answers[time_usec] = answer
-            if len(self.recent_answers) > RESEND_WINDOW:
-                del self.recent_answers[next(iter(self.recent_answers))]
+            self._keep_answer(time_usec, answer)
             if self.last_sent is not None:
                 self.stats.waits.add(received - self.last_sent)
         self.endpoint.send(answer)

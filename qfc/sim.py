@@ -5,6 +5,7 @@ companion sees exactly what it would see over UDP; only the sockets are left out
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -19,6 +20,21 @@ from sitl.plant import Plant, load_vehicle, plant_config
 from sitl.truthlog import COLUMNS
 
 
+def build(scenario: str, seeds: Sequence[int] | None = None, duration: float | None = None,
+          companion: str | None = None, companion_overrides: dict[str, Any] | None = None,
+          plant_overrides: dict[str, Any] | None = None) -> tuple[Plant, FlightStack]:
+    """The plant of ``scenario`` with one vehicle per seed (default: the scenario's seed) and the companion stack
+    for as many vehicles; ``companion`` names the companion config (default: the scenario's)."""
+    scn = load_scenario(scenario)
+    seeds = [scn.seed] if seeds is None else list(seeds)
+    extra = {"plant": {"duration": duration or scn.duration, "seed": int(seeds[0])}}
+    cfg = plant_config(scn.profile, merge(merge(scn.plant_overrides, plant_overrides or {}), extra), scn.source)
+    plant = Plant(cfg, seeds)
+    ccfg, src = companion_config(companion or scn.companion, merge(scn.companion_overrides, companion_overrides or {}))
+    stack = FlightStack(ccfg, src, load_vehicle(ccfg.get("vehicle", {}).get("name", "qball2")), len(seeds), cfg.step)
+    return plant, stack
+
+
 def simulate(
     scenario: str,
     companion_overrides: dict[str, Any] | None = None,
@@ -29,12 +45,9 @@ def simulate(
     companion: str | None = None,
 ) -> tuple[dict[str, np.ndarray], FlightStack]:
     """``companion`` names the companion config (default: the scenario's)."""
-    scn = load_scenario(scenario)
-    extra = {"plant": {"duration": duration or scn.duration, "seed": scn.seed if seed is None else seed}}
-    cfg = plant_config(scn.profile, merge(merge(scn.plant_overrides, plant_overrides or {}), extra), scn.source)
-    plant = Plant(cfg)
-    ccfg, src = companion_config(companion or scn.companion, merge(scn.companion_overrides, companion_overrides or {}))
-    stack = FlightStack(ccfg, src, load_vehicle(ccfg.get("vehicle", {}).get("name", "qball2")), 1, cfg.step)
+    plant, stack = build(scenario, None if seed is None else [seed], duration, companion, companion_overrides,
+                         plant_overrides)
+    cfg = plant.cfg
     unwrap = YawUnwrapper(1)
     packer = wire.mavlink2.MAVLink(None, srcSystem=wire.PLANT_SYSID)
     parser = wire.mavlink2.MAVLink(None)

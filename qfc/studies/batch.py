@@ -21,13 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from qfc.config import merge
-from qfc.loop import FlightStack, TickRecord, companion_config
+from qfc.loop import FlightStack, TickRecord
 from qfc.messages import Measurement
-from qfc.scenario import load_scenario
+from qfc.sim import build
 from qfc.wire import mavlink as wire
 from qfc.wire.frames import YawUnwrapper
-from sitl.plant import Plant, load_vehicle, plant_config
+from sitl.plant import Plant
 from sitl.truthlog import COLUMNS
 
 
@@ -53,26 +52,13 @@ class BatchFlight:
         return {name: column[:, i] for name, column in self.truth.items()}
 
 
-def build_batch(scenario: str, seeds: Sequence[int], duration: float | None = None, companion: str | None = None,
-                companion_overrides: dict[str, Any] | None = None,
-                plant_overrides: dict[str, Any] | None = None) -> tuple[Plant, FlightStack]:
-    """The plant of N = len(seeds) vehicles and the companion stack of ``scenario`` (as qfc.sim.simulate)."""
-    scn = load_scenario(scenario)
-    extra = {"plant": {"duration": duration or scn.duration, "seed": int(seeds[0])}}
-    cfg = plant_config(scn.profile, merge(merge(scn.plant_overrides, plant_overrides or {}), extra), scn.source)
-    plant = Plant(cfg, seeds)
-    ccfg, src = companion_config(companion or scn.companion, merge(scn.companion_overrides, companion_overrides or {}))
-    stack = FlightStack(ccfg, src, load_vehicle(ccfg.get("vehicle", {}).get("name", "qball2")), len(seeds), cfg.step)
-    return plant, stack
-
-
 def fly_batch(scenario: str, seeds: Sequence[int], duration: float | None = None, companion: str | None = None,
               companion_overrides: dict[str, Any] | None = None, plant_overrides: dict[str, Any] | None = None,
               keep_truth: bool = True,
               on_tick: Callable[[TickRecord, Plant], None] | None = None) -> BatchFlight:
     """Fly ``scenario`` for every seed at once (module docstring); ``on_tick(record, plant)`` after each step's
     companion tick, with the plant at the instant the pose was taken."""
-    plant, stack = build_batch(scenario, seeds, duration, companion, companion_overrides, plant_overrides)
+    plant, stack = build(scenario, seeds, duration, companion, companion_overrides, plant_overrides)
     n, cfg = plant.n, plant.cfg
     unwrap = YawUnwrapper(n)
     n_steps = int(round(cfg.duration / cfg.step))

@@ -32,6 +32,7 @@ from __future__ import annotations
 import numpy as np
 
 from qfc.config import Section
+from qfc.jit import kernel
 from qfc.messages import RotorThrusts, Wrench
 from qfc.model import QBall2Params, mixer_matrix
 from qfc.registry import register
@@ -68,6 +69,8 @@ class InverseMixer:
         n = len(wrench.thrust)
         e = np.ones((n, 4)) if effectiveness is None else np.clip(effectiveness, 1e-3, 1.0)
         failed = np.zeros(n, dtype=int) if failed_rotor is None else failed_rotor
+        if not failed.any():
+            return self._four(wrench.thrust, wrench.torque, e)
         thrust = np.empty((n, 4))
         saturated = np.zeros(n, dtype=bool)
         for r in np.unique(failed):
@@ -81,27 +84,20 @@ class InverseMixer:
         return RotorThrusts(thrust, saturated)
 
     def _four(self, u_z: np.ndarray, tau: np.ndarray, e: np.ndarray | None) -> RotorThrusts:
-        """All four rotors; delivered-thrust limits e_i T_max when ``e`` is given, commands D_i / e_i."""
-        base = np.column_stack([u_z, tau[:, 0], tau[:, 1], np.zeros_like(u_z)]) @ self._MinvT
-        yaw = tau[:, 2:3] * self._MinvT[3][None, :]
-        upper = np.broadcast_to(self.T_max if e is None else self.T_max * e, base.shape)
-        thrust = base + yaw
-        outside = np.any((thrust < 0.0) | (thrust > upper), axis=1)
-        if np.any(outside):
-            alpha = np.ones(len(thrust))
-            with np.errstate(divide="ignore", invalid="ignore"):
-                up = np.where(yaw > 0, (upper - base) / yaw, np.inf)
-                down = np.where(yaw < 0, (0.0 - base) / yaw, np.inf)
-            limit = np.clip(np.minimum(up, down).min(axis=1), 0.0, 1.0)
-            alpha = np.where(outside, limit, alpha)
-            if self.saturation == "clip":
-                thrust = np.clip(base + alpha[:, None] * yaw, 0.0, upper)
-            else:
-                moments = base - u_z[:, None] * self._collective4[None, :] + alpha[:, None] * yaw
-                rows = np.flatnonzero(outside)
-                thrust[rows] = fit_collective(moments[rows], self._collective4, upper[rows], u_z[rows])
-        if e is not None:
-            thrust = thrust / e
+        """All four rotors; delivered-thrust limits e_i T_max when ``e`` is given, commands D_i / e_i
+        (:func:`_inverse_mixer`; the collective rule's refit, rare, in :func:`fit_collective`)."""
+        n = len(u_z)
+        effectiveness = np.ones((n, 4)) if e is None else np.ascontiguousarray(e, dtype=float)
+        thrust, outside, alpha = np.empty((n, 4)), np.empty(n, dtype=np.bool_), np.empty(n)
+        _inverse_mixer(np.ascontiguousarray(u_z, dtype=float), np.ascontiguousarray(tau, dtype=float),
+                       effectiveness, self.M_inv, self.T_max, self.saturation == "clip", thrust, outside, alpha)
+        if self.saturation != "clip" and np.any(outside):
+            rows = np.flatnonzero(outside)
+            base = np.column_stack([u_z[rows], tau[rows, 0], tau[rows, 1], np.zeros(rows.size)]) @ self._MinvT
+            yaw = tau[rows, 2:3] * self._MinvT[3][None, :]
+            moments = base - u_z[rows, None] * self._collective4[None, :] + alpha[rows, None] * yaw
+            upper = self.T_max * effectiveness[rows]
+            thrust[rows] = fit_collective(moments, self._collective4, upper, u_z[rows]) / effectiveness[rows]
         return RotorThrusts(thrust, outside)
 
     def _three_rotor(self, rotor: int, u_z: np.ndarray, tau: np.ndarray, e: np.ndarray) -> RotorThrusts:
@@ -115,6 +111,40 @@ class InverseMixer:
         thrust[:, cols] = delivered / e[:, cols]
         saturated = np.any(np.abs(delivered - (moments + u_z[:, None] * inv[None, :, 0])) > 1e-9, axis=1)
         return RotorThrusts(thrust, saturated)
+
+
+@kernel
+def _inverse_mixer(u_z, tau, e, M_inv, T_max, clip, thrust, outside, alpha):  # pragma: no cover - compiled
+    """T = M^-1 (u_z, tau) per vehicle into ``thrust`` (N, 4), inside 0 <= e_i T_i <= e_i T_max (module
+    docstring): where it leaves the box, ``alpha`` (N,) is the largest yaw scale in [0, 1] that keeps the
+    delivered thrusts D = base + alpha yaw inside and ``outside`` (N,) is set; with ``clip`` what is still
+    outside is clipped, else ``thrust`` holds base + alpha yaw unclipped (the caller refits the collective).
+    Commands are D / e."""
+    for v in range(u_z.shape[0]):
+        out = False
+        base = np.empty(4)
+        yaw = np.empty(4)
+        for i in range(4):
+            base[i] = M_inv[i, 0] * u_z[v] + M_inv[i, 1] * tau[v, 0] + M_inv[i, 2] * tau[v, 1]
+            yaw[i] = tau[v, 2] * M_inv[i, 3]
+            total = base[i] + yaw[i]
+            if total < 0.0 or total > T_max * e[v, i]:
+                out = True
+        scale = 1.0
+        if out:
+            for i in range(4):
+                if yaw[i] > 0:
+                    scale = min(scale, (T_max * e[v, i] - base[i]) / yaw[i])
+                elif yaw[i] < 0:
+                    scale = min(scale, (0.0 - base[i]) / yaw[i])
+            scale = max(scale, 0.0)
+        outside[v] = out
+        alpha[v] = scale
+        for i in range(4):
+            delivered = base[i] + scale * yaw[i]
+            if out and clip:
+                delivered = min(max(delivered, 0.0), T_max * e[v, i])
+            thrust[v, i] = delivered / e[v, i]
 
 
 def fit_collective(moments: np.ndarray, n_dir: np.ndarray, upper: np.ndarray, u_z: np.ndarray) -> np.ndarray:

@@ -71,10 +71,11 @@ def constraint_margins(failed_rotor: np.ndarray, est: StateEstimate, att: Attitu
                        p: QBall2Params) -> np.ndarray:
     """Margins (N, 3): (69) for the failed rotor (rad/s^2; NaN where no rotor has failed), and (71) for the
     roll and pitch rates (rad/s). A negative margin is a violated constraint."""
-    f = feedforward_terms(est, att, p)
     margins = np.full((len(failed_rotor), 3), np.nan)
-    for rotor, (axis, sign) in CONSTRAINED_AXIS.items():
-        rows = failed_rotor == rotor
-        margins[rows, 0] = sign * f[rows, axis]
+    if np.any(failed_rotor):
+        f = feedforward_terms(est, att, p)
+        for rotor, (axis, sign) in CONSTRAINED_AXIS.items():
+            rows = failed_rotor == rotor
+            margins[rows, 0] = sign * f[rows, axis]
     margins[:, 1:] = rate_bounds(p)[None, :] - np.abs(est.eta2[:, :2])
     return margins

@@ -46,8 +46,10 @@ import numpy as np
 from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 
 from qfc.config import Section
+from qfc.diagnosers.reduced_ftsmo import channel_model
+from qfc.jit import kernel
 from qfc.messages import FaultEstimate, Measurement
-from qfc.model import QBall2Params, mixer_matrix, w_eta
+from qfc.model import QBall2Params, mixer_matrix
 from qfc.observers.reacquire import SlopeWindow
 from qfc.registry import register
 
@@ -98,14 +100,18 @@ class AbruptChangeEstimator:
         self._was_active = np.zeros(n_vehicles, dtype=bool)  # after start_time and above min_height last step
         self.first_t: float | None = None  # sim time of the first pose seen: start_time counts from it
         self._sum = np.zeros((n_vehicles, 4))  # sum of the samples in the baseline's window
-        self._count = np.zeros(n_vehicles, dtype=np.int64)  # samples in the baseline's window
+        self._in_window = np.zeros(n_vehicles, dtype=np.int64)  # samples in the baseline's window
         self.threshold, self.pair_margin = threshold, pair_margin
         self.persistence, self.release = persistence, release
         self.min_loe, self.min_thrust, self.start_time, self.min_height = min_loe, min_thrust, start_time, min_height
         self._M = mixer_matrix(params)
-        self._MT = self._M.T
         self._damping = np.concatenate([[params.az], params.Lambda_eta])
         self.x = np.zeros((n_vehicles, 4, 3))  # (q, q', delta) per channel
+        # This step's measurement, zeta(chi1) and model acceleration, reused.
+        self._y, self._zeta, self._accel = (np.zeros((n_vehicles, 4)) for _ in range(3))
+        self._best = np.zeros(n_vehicles, dtype=np.int64)  # this step's best hypothesis, statistic and gammas
+        self._stat, self._gammas = np.zeros(n_vehicles), np.zeros((n_vehicles, len(HYPOTHESES), 4))
+        self._calm = np.zeros(n_vehicles, dtype=bool)
         self._reacquiring = SlopeWindow()
         self._held_delta = np.zeros((n_vehicles, 4))
         self.baseline = np.zeros((n_vehicles, 4))
@@ -138,14 +144,15 @@ class AbruptChangeEstimator:
         )
 
     def _filter(self, meas: Measurement, thrust: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """One Kalman step; returns delta (N, 4) and zeta(chi1) (N, 4)."""
+        """One Kalman step (:func:`_predict_correct`); returns delta (N, 4) and zeta(chi1) (N, 4)."""
         p = self.p
-        y = np.empty((self.n, 4))
+        y = self._y
         y[:, 0] = meas.position[:, 2]
         y[:, 1:] = meas.eta1
-        zeta = np.empty((self.n, 4))
-        zeta[:, 0] = np.cos(meas.eta1[:, 0]) * np.cos(meas.eta1[:, 1]) / p.mass
-        zeta[:, 1:] = p.J_inv
+        zeta, accel = self._zeta, self._accel
+        channel_model(np.ascontiguousarray(meas.eta1, dtype=float), np.ascontiguousarray(self.x[:, :, 1]),
+                      np.ascontiguousarray(thrust, dtype=float), self._M, p.mass, p.J_inv, p.Xi, self._damping,
+                      p.g, zeta, accel)
         if not self.initialized:
             self.x[:, :, 0] = y
             self.initialized = True
@@ -155,18 +162,7 @@ class AbruptChangeEstimator:
         if phase == "anchor":
             x[:, :, 0] = y
             return x[:, :, 2], zeta
-        rate = x[:, :, 1]
-        accel = zeta * (thrust @ self._MT)  # (36b) with the expected thrusts
-        accel[:, 0] -= p.g
-        accel[:, 1:] += p.Xi * w_eta(rate[:, 1:])
-        accel -= self._damping * rate
-        accel += x[:, :, 2]
-        q = x[:, :, 0] + dt * rate + 0.5 * dt * dt * accel
-        v = rate + dt * accel
-        innovation = y - q
-        x[:, :, 0] = q + self.K[:, 0] * innovation
-        x[:, :, 1] = v + self.K[:, 1] * innovation
-        x[:, :, 2] += self.K[:, 2] * innovation
+        _predict_correct(x, y, accel, self.K, dt)
         if phase:  # inside the window: delta held
             x[:, :, 2] = self._held_delta
         if phase == "done":
@@ -186,103 +182,192 @@ class AbruptChangeEstimator:
         """``thrust``: (N, 4) thrusts the rotors were expected to deliver over the last step (no fault)."""
         delta, zeta = self._filter(meas, thrust, dt)
         change = delta - self.baseline
-        # Fault signatures per unit gamma: column i = zeta M e_i T_i (delta = -S gamma).
         usable = thrust > self.min_thrust
-        S = zeta[:, :, None] * self._M[None, :, :] * np.where(usable, thrust, 0.0)[:, None, :]
-        best, stat, gammas = self._best_hypothesis(S, change)
-        rows = np.arange(self.n)
+        best, stat, gammas = self._best_hypothesis(zeta, np.where(usable, thrust, 0.0), change)
         if self.first_t is None:
             self.first_t = meas.t
-        active = (meas.t - self.first_t >= self.start_time) & (meas.position[:, 2] >= self.min_height)
-        # A vehicle that becomes active (after start_time, lifting off) learns its baseline again from airborne
-        # samples and is armed once the baseline's history is full: a baseline taken on the floor holds the
-        # floor's reaction, and a suspicion raised on it froze that baseline for the rest of the flight.
-        self._forget(active & ~self._was_active)
-        self._was_active = active
-        armed = active & (self._filled >= self._delay + self._window)
-        alarm = armed & (stat > self.threshold) & (gammas[rows, best].max(axis=1) >= self.min_loe)
-        # A hypothesis other than the raised one must win `persistence` samples in a row to be raised (it
-        # replaces the raised one: a second rotor failing makes a pair win); the raised one is dropped after
-        # `release` samples without an alarm.
-        candidate = alarm & (best != self.current)
-        self._count = np.where(candidate & (best == self._pending), self._count + 1, candidate.astype(np.int64))
-        self._pending = np.where(candidate, best, -1)
-        switch = candidate & (self._count >= self.persistence)
-        self.current = np.where(switch, best, self.current)
-        self._quiet = np.where(~alarm & (self.current >= 0), self._quiet + 1, 0)
-        self.current = np.where((self._quiet >= self.release) | ~armed, -1, self.current)
-        raised = self.current >= 0
-        self.suspected = np.where(raised[:, None], MEMBERS[np.maximum(self.current, 0)], False)
-        # gamma of the raised hypothesis from the newest fit; a rotor whose thrust is too small to tell
-        # holds its last value.
-        fit = gammas[rows, np.maximum(self.current, 0)]
-        self.loe = np.where(self.suspected, np.where(usable, fit, self.loe), 0.0)
-        self._remember(delta, ~raised & ~alarm)
-        return FaultEstimate(delta.copy(), change, self.loe.copy(), stat, self.suspected.copy())
+        active = (meas.position[:, 2] >= self.min_height) & (
+            meas.t - self.first_t >= self.start_time)
+        calm = self._calm
+        _track_hypotheses(active, best, stat, gammas, usable, MEMBERS, self.threshold, self.min_loe,
+                          self.persistence, self.release, self._delay + self._window, self._was_active,
+                          self._filled, self._sum, self._in_window, self.current, self._pending, self._count,
+                          self._quiet, self.suspected, self.loe, calm)
+        self._remember(delta, calm)
+        return FaultEstimate(delta.copy(), change, self.loe.copy(), stat.copy(), self.suspected.copy())
 
     def _forget(self, rows: np.ndarray) -> None:
         """The vehicles ``rows`` (bool (N,)) start their baseline's history again."""
         self._filled[rows] = 0
         self._sum[rows] = 0.0
-        self._count[rows] = 0
+        self._in_window[rows] = 0
 
     def _remember(self, delta: np.ndarray, calm: np.ndarray) -> None:
-        """Append delta of the calm vehicles to their history and update their baselines: the mean of the
-        oldest ``window`` remembered samples (of the oldest max(1, k - delay) while k < delay + window have
-        been remembered), kept as a running sum (the window moves by one sample per call at most)."""
-        rows = np.flatnonzero(calm)
-        if rows.size == 0:
-            return
-        size, window, delay = self._delay + self._window, self._window, self._delay
-        head, filled = self._head[rows], self._filled[rows]
-        full = filled == size
-        f_rows, f_head = rows[full], head[full]
-        # Full: the oldest sample (overwritten now) leaves the window, the one `window` after it enters.
-        self._sum[f_rows] += self._history[f_rows, (f_head + window) % size] - self._history[f_rows, f_head]
-        self._history[rows, head] = delta[rows]
-        # Filling: the window grows by the sample at offset m_old from the oldest when m grows.
-        g = ~full
-        g_rows, g_filled = rows[g], filled[g]
-        m_old = np.where(g_filled > 0, np.minimum(np.maximum(1, g_filled - delay), window), 0)
-        m_new = np.minimum(np.maximum(1, g_filled + 1 - delay), window)
-        grows = m_new > m_old
-        oldest = (head[g] - g_filled) % size
-        add_rows = g_rows[grows]
-        self._sum[add_rows] += self._history[add_rows, (oldest[grows] + m_old[grows]) % size]
-        self._count[g_rows] = m_new
-        self._count[f_rows] = window
-        self._head[rows] = (head + 1) % size
-        self._filled[rows] = np.minimum(filled + 1, size)
-        self.baseline[rows] = self._sum[rows] / self._count[rows, None]
+        """Append delta of the calm vehicles to their history and update their baselines (:func:`_remember`)."""
+        _remember(np.ascontiguousarray(delta, dtype=float), np.ascontiguousarray(calm, dtype=np.bool_),
+                  self._history, self._head, self._filled, self._sum, self._in_window, self.baseline,
+                  self._delay, self._window)
 
-    def _best_hypothesis(self, S: np.ndarray, change: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _best_hypothesis(self, zeta: np.ndarray, thrust: np.ndarray,
+                         change: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Index into HYPOTHESES and statistic (N,) of the best admissible hypothesis, and every hypothesis's
-        gamma (N, H, 4), clipped to [0, 1]."""
-        n = self.n
-        W = self.weights
-        WS = W[None, :, None] * S  # (N, 4 channels, 4 rotors)
-        b = -np.einsum("nci,nc->ni", WS, change)  # S^T W (-change)
-        G = np.einsum("nci,ncj->nij", S, WS)  # S^T W S
-        stats = np.full((n, len(HYPOTHESES)), -np.inf)
-        gammas = np.zeros((n, len(HYPOTHESES), 4))
-        for h, members in enumerate(HYPOTHESES):
-            if len(members) == 1:
-                i = members[0]
-                g = b[:, i] / np.where(G[:, i, i] > 0, G[:, i, i], np.inf)
-                ok = g > 0
-                stats[:, h] = np.where(ok, g * b[:, i], -np.inf)
-                gammas[:, h, i] = np.minimum(np.maximum(g, 0.0), 1.0)
-            else:
-                i, j = members
-                a, c, d = G[:, i, i], G[:, i, j], G[:, j, j]
-                det = a * d - c * c
-                safe = np.where(np.abs(det) > 1e-12 * np.maximum(a * d, 1e-300), det, np.inf)
-                gi = (d * b[:, i] - c * b[:, j]) / safe
-                gj = (a * b[:, j] - c * b[:, i]) / safe
-                ok = (gi > 0) & (gj > 0)
-                stats[:, h] = np.where(ok, gi * b[:, i] + gj * b[:, j] - self.pair_margin, -np.inf)
-                gammas[:, h, i] = np.minimum(np.maximum(gi, 0.0), 1.0)
-                gammas[:, h, j] = np.minimum(np.maximum(gj, 0.0), 1.0)
-        best = np.argmax(stats, axis=1)
-        stat = stats[np.arange(n), best]
-        return best, np.where(np.isfinite(stat), stat, 0.0), gammas
+        gamma (N, H, 4), clipped to [0, 1] (:func:`_fit_hypotheses`); ``thrust`` (N, 4) is 0 where too small to
+        tell."""
+        best, stat, gammas = self._best, self._stat, self._gammas
+        _fit_hypotheses(zeta, self._M, np.ascontiguousarray(thrust, dtype=float),
+                        np.ascontiguousarray(change, dtype=float), self.weights, self.pair_margin, PAIRS,
+                        best, stat, gammas)
+        return best, stat, gammas
+
+
+# ---------------------------------------------------------------------------------------------- step kernels
+# Written over the leading vehicle axis and compiled (qfc.jit); the class above holds the state.
+
+PAIRS = np.array([h for h in HYPOTHESES if len(h) == 2], dtype=np.int64)  # (6, 2), after the 4 singles
+
+
+@kernel
+def _predict_correct(x, y, accel, K, dt):  # pragma: no cover - compiled
+    """One steady-state Kalman step of the (q, q', delta) filter per channel, in place on ``x`` (N, 4, 3):
+    q'' = ``accel`` + delta, with ``accel`` the model acceleration (36b) of the expected thrusts
+    (qfc.diagnosers.reduced_ftsmo.channel_model), predicted over dt with delta held, then corrected by the
+    gains K (4, 3) on the innovation y - q."""
+    for v in range(x.shape[0]):
+        for c in range(4):
+            rate = x[v, c, 1]
+            a = accel[v, c] + x[v, c, 2]
+            q = x[v, c, 0] + dt * rate + 0.5 * dt * dt * a
+            innovation = y[v, c] - q
+            x[v, c, 0] = q + K[c, 0] * innovation
+            x[v, c, 1] = rate + dt * a + K[c, 1] * innovation
+            x[v, c, 2] += K[c, 2] * innovation
+
+
+@kernel
+def _fit_hypotheses(zeta, M, thrust, change, W, pair_margin, pairs, best, stat, gammas):  # pragma: no cover
+    """The GLR of every hypothesis (module docstring, 3.) per vehicle, into ``best`` (N,), ``stat`` (N,) and
+    ``gammas`` (N, H, 4).
+
+    With the signature S = zeta M diag(T) (delta = -S gamma), b = S^T W (-change) and G = S^T W S: a single rotor
+    i has gamma = b_i / G_ii and statistic gamma b_i; a pair (i, j) solves the 2x2 system G_HH gamma = b_H and
+    scores gamma . b_H - pair_margin; a hypothesis is admissible only with every gamma > 0. The best is the
+    first of the highest statistic (0 with statistic 0 where none is admissible)."""
+    n_singles = 4
+    for v in range(zeta.shape[0]):
+        S = np.empty((4, 4))
+        for c in range(4):
+            for i in range(4):
+                S[c, i] = zeta[v, c] * M[c, i] * thrust[v, i]
+        b = np.zeros(4)
+        G = np.zeros((4, 4))
+        for c in range(4):
+            for i in range(4):
+                b[i] -= W[c] * S[c, i] * change[v, c]
+                for j in range(4):
+                    G[i, j] += S[c, i] * (W[c] * S[c, j])
+        top, top_h = -np.inf, 0
+        for h in range(gammas.shape[1]):
+            for i in range(4):
+                gammas[v, h, i] = 0.0
+        for i in range(n_singles):
+            g = b[i] / G[i, i] if G[i, i] > 0 else 0.0
+            gammas[v, i, i] = min(max(g, 0.0), 1.0)
+            score = g * b[i] if g > 0 else -np.inf
+            if score > top:
+                top, top_h = score, i
+        for k in range(pairs.shape[0]):
+            h = n_singles + k
+            i, j = pairs[k, 0], pairs[k, 1]
+            a, c, d = G[i, i], G[i, j], G[j, j]
+            det = a * d - c * c
+            if not abs(det) > 1e-12 * max(a * d, 1e-300):
+                det = np.inf
+            gi = (d * b[i] - c * b[j]) / det
+            gj = (a * b[j] - c * b[i]) / det
+            gammas[v, h, i] = min(max(gi, 0.0), 1.0)
+            gammas[v, h, j] = min(max(gj, 0.0), 1.0)
+            score = gi * b[i] + gj * b[j] - pair_margin if (gi > 0 and gj > 0) else -np.inf
+            if score > top:
+                top, top_h = score, h
+        best[v] = top_h
+        stat[v] = top if np.isfinite(top) else 0.0
+
+
+@kernel
+def _track_hypotheses(active, best, stat, gammas, usable, members, threshold, min_loe, persistence, release, size,
+                      was_active, filled, window_sum, in_window, current, pending, count, quiet, suspected, loe,
+                      calm):  # pragma: no cover - compiled
+    """The suspicion's state machine per vehicle (module docstring, 3.), in place; ``calm`` (N,) receives which
+    vehicles' delta joins the baseline (neither raised nor alarming).
+
+    A vehicle that becomes ``active`` (after start_time, lifting off) learns its baseline again from airborne
+    samples and is armed once the baseline's history (``size`` samples) is full: a baseline taken on the floor
+    holds the floor's reaction, and a suspicion raised on it froze that baseline for the rest of the flight.
+    An alarm is an armed vehicle whose best statistic passes ``threshold`` with an identified LOE of at least
+    ``min_loe``. A hypothesis other than the raised one must win ``persistence`` samples in a row to be raised
+    (it replaces the raised one: a second rotor failing makes a pair win); the raised one is dropped after
+    ``release`` samples without an alarm, and at once when the vehicle is not armed. The LOE of the raised
+    hypothesis is its newest fit; a rotor whose thrust is too small to tell (not ``usable``) holds its last
+    value."""
+    for v in range(best.shape[0]):
+        if active[v] and not was_active[v]:
+            filled[v] = 0
+            in_window[v] = 0
+            for c in range(4):
+                window_sum[v, c] = 0.0
+        was_active[v] = active[v]
+        armed = active[v] and filled[v] >= size
+        h = best[v]
+        top_loe = 0.0
+        for i in range(4):
+            top_loe = max(top_loe, gammas[v, h, i])
+        alarm = armed and stat[v] > threshold and top_loe >= min_loe
+        candidate = alarm and h != current[v]
+        count[v] = count[v] + 1 if (candidate and h == pending[v]) else (1 if candidate else 0)
+        pending[v] = h if candidate else -1
+        if candidate and count[v] >= persistence:
+            current[v] = h
+        quiet[v] = quiet[v] + 1 if (not alarm and current[v] >= 0) else 0
+        if quiet[v] >= release or not armed:
+            current[v] = -1
+        raised = current[v] >= 0
+        for i in range(4):
+            suspected[v, i] = raised and members[current[v], i]
+            if not suspected[v, i]:
+                loe[v, i] = 0.0
+            elif usable[v, i]:
+                loe[v, i] = gammas[v, current[v], i]
+        calm[v] = not raised and not alarm
+
+
+@kernel
+def _remember(delta, calm, history, head, filled, window_sum, in_window, baseline, delay,
+              window):  # pragma: no cover - compiled
+    """Append delta of the calm vehicles to their ring buffer ``history`` (N, delay + window, 4) and update their
+    baselines: the mean of the oldest ``window`` remembered samples (of the oldest max(1, k - delay) while
+    k < delay + window have been remembered), kept as a running sum ``window_sum`` over ``in_window`` samples
+    (the window moves by one sample per call at most)."""
+    size = delay + window
+    for v in range(delta.shape[0]):
+        if not calm[v]:
+            continue
+        k, f = head[v], filled[v]
+        if f == size:  # full: the oldest sample (overwritten now) leaves the window, the one `window` after it enters
+            for c in range(4):
+                window_sum[v, c] += history[v, (k + window) % size, c] - history[v, k, c]
+        for c in range(4):
+            history[v, k, c] = delta[v, c]
+        if f == size:
+            in_window[v] = window
+        else:  # filling: the window grows by the sample at offset m_old from the oldest when m grows
+            m_old = min(max(1, f - delay), window) if f > 0 else 0
+            m_new = min(max(1, f + 1 - delay), window)
+            if m_new > m_old:
+                oldest = (k - f) % size
+                for c in range(4):
+                    window_sum[v, c] += history[v, (oldest + m_old) % size, c]
+            in_window[v] = m_new
+        head[v] = (k + 1) % size
+        filled[v] = min(f + 1, size)
+        for c in range(4):
+            baseline[v, c] = window_sum[v, c] / in_window[v]

@@ -21,6 +21,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from qfc.jit import kernel
 from qfc.model import QBall2Params, mixer_matrix
 
 Z, PHI, THETA, PSI = 0, 1, 2, 3
@@ -55,9 +56,22 @@ def sigma(mu: np.ndarray, bounds: DisturbanceBounds) -> np.ndarray:
     sigma_z = 0 if |mu_z| <= D3, else d_lower_z (faults only push chi_z down);
     sigma_n = 0 if |mu_n| <= D_n, d_upper_n if mu_n > 0, d_lower_n if mu_n < 0, for n = phi, theta, psi.
     """
-    out = np.where(mu > 0, bounds.upper, bounds.lower)
-    out[:, Z] = bounds.lower[Z]
-    return np.where(exceeds(mu, bounds.D), out, 0.0)
+    mu = np.ascontiguousarray(mu, dtype=float)
+    out = np.empty_like(mu)
+    _sigma(mu, bounds.lower, bounds.upper, bounds.D, out)
+    return out
+
+
+@kernel
+def _sigma(mu, lower, upper, D, out):  # pragma: no cover - compiled
+    for v in range(mu.shape[0]):
+        for c in range(mu.shape[1]):
+            if not abs(mu[v, c]) > D[c]:
+                out[v, c] = 0.0
+            elif c == Z or not mu[v, c] > 0:
+                out[v, c] = lower[c]
+            else:
+                out[v, c] = upper[c]
 
 
 def rho_lambda(mu: np.ndarray, sig: np.ndarray, D: np.ndarray, cc: np.ndarray,
@@ -69,16 +83,34 @@ def rho_lambda(mu: np.ndarray, sig: np.ndarray, D: np.ndarray, cc: np.ndarray,
     rho4 flips the last sign. lambda1 = (s_z - mu_z - D_z)/(2 cc/m) + (s_psi - mu_psi - D_psi)/(2 K_tau/Jz);
     lambda2 = (s_z - mu_z - D_z)/(2 cc/m) + (mu_psi - s_psi - D_psi)/(2 K_tau/Jz).
     """
-    e = sig - mu
-    heave = e[:, Z] * p.mass / (4.0 * cc)
-    yaw = e[:, PSI] * p.Jz / (4.0 * p.K_tau)
-    pitch = e[:, THETA] * p.Jy / (2.0 * p.L)
-    roll = e[:, PHI] * p.Jx / (2.0 * p.L)
-    rho = np.stack([heave + yaw + pitch, heave + yaw - pitch, heave - yaw + roll, heave - yaw - roll], axis=1)
-    heave_d = (e[:, Z] - D[Z]) * p.mass / (2.0 * cc)
-    lam = np.stack([heave_d + (e[:, PSI] - D[PSI]) * p.Jz / (2.0 * p.K_tau),
-                    heave_d + (-e[:, PSI] - D[PSI]) * p.Jz / (2.0 * p.K_tau)], axis=1)
+    mu = np.ascontiguousarray(mu, dtype=float)
+    n = mu.shape[0]
+    rho, lam = np.empty((n, 4)), np.empty((n, 2))
+    _rho_lambda(mu, np.ascontiguousarray(sig, dtype=float), np.asarray(D, dtype=float), _per_vehicle(cc, n),
+                p.mass, p.Jx, p.Jy, p.Jz, p.L, p.K_tau, rho, lam)
     return rho, lam
+
+
+def _per_vehicle(x, n: int) -> np.ndarray:
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=float), (n,)))
+
+
+@kernel
+def _rho_lambda(mu, sig, D, cc, mass, Jx, Jy, Jz, L, K_tau, rho, lam):  # pragma: no cover - compiled
+    for v in range(mu.shape[0]):
+        e_z, e_phi, e_theta, e_psi = (sig[v, Z] - mu[v, Z], sig[v, PHI] - mu[v, PHI], sig[v, THETA] - mu[v, THETA],
+                                      sig[v, PSI] - mu[v, PSI])
+        heave = e_z * mass / (4.0 * cc[v])
+        yaw = e_psi * Jz / (4.0 * K_tau)
+        pitch = e_theta * Jy / (2.0 * L)
+        roll = e_phi * Jx / (2.0 * L)
+        rho[v, 0] = heave + yaw + pitch
+        rho[v, 1] = heave + yaw - pitch
+        rho[v, 2] = heave - yaw + roll
+        rho[v, 3] = heave - yaw - roll
+        heave_d = (e_z - D[Z]) * mass / (2.0 * cc[v])
+        lam[v, 0] = heave_d + (e_psi - D[PSI]) * Jz / (2.0 * K_tau)
+        lam[v, 1] = heave_d + (-e_psi - D[PSI]) * Jz / (2.0 * K_tau)
 
 
 def algorithm_pair(mu_n: np.ndarray, D_n: float, rho_neg: np.ndarray, rho_pos: np.ndarray,
@@ -95,20 +127,46 @@ def algorithm_pair(mu_n: np.ndarray, D_n: float, rho_neg: np.ndarray, rho_pos: n
     worst-case tests: no admissible disturbance explains the other channels with that rotor healthy). A
     residual that overshoots its bound while an observer settles after a fault ends then names no rotor.
     """
-    big = np.abs(mu_n) > D_n
-    neg = big & (mu_n < 0)
-    pos = big & (mu_n > 0)
-    both = (np.abs(mu_n) < D_n) & (lam > 0)
-    a_neg = (neg & (rho_neg > 0 if confirm else True)) | (pos & (rho_neg > 0)) | both
-    a_pos = (pos & (rho_pos > 0 if confirm else True)) | (neg & (rho_pos > 0)) | both
+    mu_n = np.ascontiguousarray(mu_n, dtype=float)
+    n = mu_n.shape[0]
+    a_neg, a_pos = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
+    _algorithm_pairs(mu_n, float(D_n), _per_vehicle(rho_neg, n), _per_vehicle(rho_pos, n), _per_vehicle(lam, n),
+                     bool(confirm), a_neg, a_pos)
     return a_neg, a_pos
+
+
+@kernel
+def _pair(mu_n, D_n, rho_neg, rho_pos, lam, confirm):  # pragma: no cover - compiled
+    """Algorithm 1 or 2 on one vehicle: (A_neg, A_pos) (:func:`algorithm_pair`)."""
+    big = abs(mu_n) > D_n
+    neg = big and mu_n < 0
+    pos = big and mu_n > 0
+    both = abs(mu_n) < D_n and lam > 0
+    a_neg = (neg and (rho_neg > 0 or not confirm)) or (pos and rho_neg > 0) or both
+    a_pos = (pos and (rho_pos > 0 or not confirm)) or (neg and rho_pos > 0) or both
+    return a_neg, a_pos
+
+
+@kernel
+def _algorithm_pairs(mu_n, D_n, rho_neg, rho_pos, lam, confirm, a_neg, a_pos):  # pragma: no cover - compiled
+    for v in range(mu_n.shape[0]):
+        a_neg[v], a_pos[v] = _pair(mu_n[v], D_n, rho_neg[v], rho_pos[v], lam[v], confirm)
+
+
+@kernel
+def _isolate(mu, D, rho, lam, confirm, alarms):  # pragma: no cover - compiled
+    for v in range(mu.shape[0]):
+        alarms[v, 0], alarms[v, 1] = _pair(mu[v, THETA], D[THETA], rho[v, 0], rho[v, 1], lam[v, 0], confirm)
+        alarms[v, 2], alarms[v, 3] = _pair(mu[v, PHI], D[PHI], rho[v, 2], rho[v, 3], lam[v, 1], confirm)
 
 
 def isolate(mu: np.ndarray, D: np.ndarray, rho: np.ndarray, lam: np.ndarray, confirm: bool = False) -> np.ndarray:
     """Alarms A_1..A_4 by Algorithms 1 and 2, (N, 4) bool (``confirm``: see :func:`algorithm_pair`)."""
-    a1, a2 = algorithm_pair(mu[:, THETA], D[THETA], rho[:, 0], rho[:, 1], lam[:, 0], confirm)
-    a3, a4 = algorithm_pair(mu[:, PHI], D[PHI], rho[:, 2], rho[:, 3], lam[:, 1], confirm)
-    return np.stack([a1, a2, a3, a4], axis=1)
+    mu = np.ascontiguousarray(mu, dtype=float)
+    alarms = np.empty((mu.shape[0], 4), dtype=np.bool_)
+    _isolate(mu, np.asarray(D, dtype=float), np.ascontiguousarray(rho, dtype=float),
+             np.ascontiguousarray(lam, dtype=float), bool(confirm), alarms)
+    return alarms
 
 
 @lru_cache(maxsize=8)
@@ -159,15 +217,32 @@ def rho_lambda_worst_case(mu: np.ndarray, bounds: DisturbanceBounds, cc: np.ndar
     false A3 = A4 alarms during rotor 1-2 faults, see `qfc report fd`); ``isolation_test = "thesis"`` selects
     (43). Every allowance only lowers rho and lambda: it can delay or withhold an alarm, never raise one.
     """
-    W = identification_matrix(p, cc)  # (N, 4, 4)
-    mu_low, mu_high = (mu, mu) if trend is None else (np.minimum(mu, mu + trend), np.maximum(mu, mu + trend))
-    lo = (bounds.lower - mu_high)[:, None, :]
-    hi = (bounds.upper - mu_low)[:, None, :]
-
-    def smallest(weights: np.ndarray) -> np.ndarray:
-        terms = np.minimum(weights * lo, weights * hi)
-        return (terms - model_uncertainty * np.abs(terms)).sum(axis=2)
-
-    rho = smallest(W)
-    lam = smallest(np.stack([W[:, 0] + W[:, 1], W[:, 2] + W[:, 3]], axis=1))
+    W = identification_matrix(p, np.asarray(cc, dtype=float))  # (N, 4, 4)
+    mu = np.ascontiguousarray(mu, dtype=float)
+    n = mu.shape[0]
+    rho, lam = np.empty((n, 4)), np.empty((n, 2))
+    _worst_case(mu, np.zeros_like(mu) if trend is None else np.ascontiguousarray(trend, dtype=float),
+                bounds.lower, bounds.upper, np.ascontiguousarray(W), float(model_uncertainty), rho, lam)
     return rho, lam
+
+
+@kernel
+def _worst_case(mu, trend, lower, upper, W, model_uncertainty, rho, lam):  # pragma: no cover - compiled
+    """rho_i = sum_j t_ij - u |t_ij|, t_ij = min(W_ij lo_j, W_ij hi_j), lo = lower - max(mu, mu + trend),
+    hi = upper - min(mu, mu + trend); lambda_1, lambda_2 the same with the rows W_1 + W_2, W_3 + W_4."""
+    lo, hi = np.empty(4), np.empty(4)
+    for v in range(mu.shape[0]):
+        for j in range(4):
+            ahead = mu[v, j] + trend[v, j]
+            lo[j] = lower[j] - max(mu[v, j], ahead)
+            hi[j] = upper[j] - min(mu[v, j], ahead)
+        for i in range(6):
+            total = 0.0
+            for j in range(4):
+                w = W[v, i, j] if i < 4 else W[v, 2 * (i - 4), j] + W[v, 2 * (i - 4) + 1, j]
+                term = min(w * lo[j], w * hi[j])
+                total += term - model_uncertainty * abs(term)
+            if i < 4:
+                rho[v, i] = total
+            else:
+                lam[v, i - 4] = total

@@ -26,7 +26,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from qfc.model import QBall2Params, mixer_matrix, w_eta
+from qfc.jit import kernel
+from qfc.model import QBall2Params, mixer_matrix
 from qfc.observers.hosm import LEVANT_RECURSIVE, SecondOrderDifferentiator, levant_gains
 
 CHANNELS = ("z", "phi", "theta", "psi")
@@ -35,9 +36,40 @@ CHANNELS = ("z", "phi", "theta", "psi")
 def zeta_diagonal(p: QBall2Params, eta1: np.ndarray) -> np.ndarray:
     """Diagonal of zeta(chi1) = diag(c_phi c_theta / m, 1/Jx, 1/Jy, 1/Jz) of (36b), (N, 4)."""
     out = np.empty((eta1.shape[0], 4))
-    out[:, 0] = np.cos(eta1[:, 0]) * np.cos(eta1[:, 1]) / p.mass
-    out[:, 1:] = p.J_inv
+    _zeta_into(np.ascontiguousarray(eta1, dtype=float), p.mass, p.J_inv, out)
     return out
+
+
+@kernel
+def _zeta_into(eta1, mass, J_inv, zeta):  # pragma: no cover - compiled
+    for v in range(eta1.shape[0]):
+        zeta[v, 0] = np.cos(eta1[v, 0]) * np.cos(eta1[v, 1]) / mass
+        for c in range(3):
+            zeta[v, c + 1] = J_inv[c]
+
+
+@kernel
+def channel_model(eta1, rate, thrust, M, mass, J_inv, Xi, damping, g, zeta, accel):  # pragma: no cover
+    """zeta(chi1) (N, 4) and the model acceleration of (36b) on (z, phi, theta, psi), (N, 4):
+
+        accel = zeta(chi1) M T + theta(chi2),   theta(chi2) = (-a_z z' - g, Xi w_eta(eta2) - Lambda_eta eta2)
+
+    for the angles ``eta1`` (N, 3), the channel rates ``rate`` (N, 4) (z', phi', theta', psi') and the rotor
+    thrusts ``thrust`` (N, 4); ``damping`` = (a_z, Lambda_eta). Shared by the FT-SMO (37) and the fast
+    estimator (qfc.diagnosers.abrupt)."""
+    _zeta_into(eta1, mass, J_inv, zeta)
+    for v in range(eta1.shape[0]):
+        gyro = (rate[v, 2] * rate[v, 3], rate[v, 1] * rate[v, 3], rate[v, 1] * rate[v, 2])  # w_eta of (1b)
+        for c in range(4):
+            wrench = 0.0
+            for i in range(4):
+                wrench += M[c, i] * thrust[v, i]
+            a = zeta[v, c] * wrench
+            if c == 0:
+                a -= g
+            else:
+                a += Xi[c - 1] * gyro[c - 1]
+            accel[v, c] = a - damping[c] * rate[v, c]
 
 
 class ReducedFTSMO:
@@ -49,9 +81,10 @@ class ReducedFTSMO:
         deltas = np.broadcast_to(np.asarray(lipschitz, dtype=float), (4,))
         self.gains = np.stack([levant_gains(float(d), recursive) for d in deltas], axis=1)  # (3, 4)
         self.hosm = SecondOrderDifferentiator(n_vehicles, 4, self.gains, discretization)
-        self._MT = mixer_matrix(params).T
+        self._M = mixer_matrix(params)
         self._damping = np.concatenate([[params.az], params.Lambda_eta])
         self._chi1 = np.zeros((n_vehicles, 4))
+        self._u, self._zeta = np.zeros((n_vehicles, 4)), np.zeros((n_vehicles, 4))
 
     def step(self, position: np.ndarray, eta1: np.ndarray, thrust: np.ndarray, dt: float) -> np.ndarray:
         """One step with the measured pose ((N, 3) position, (N, 3) Euler angles) and rotor thrusts (N, 4)."""
@@ -59,11 +92,9 @@ class ReducedFTSMO:
         chi1 = self._chi1
         chi1[:, 0] = position[:, 2]
         chi1[:, 1:] = eta1
-        chi2 = self.hosm.z2
-        u = zeta_diagonal(p, eta1) * (thrust @ self._MT)  # zeta(chi1) M T
-        u[:, 0] -= p.g
-        u[:, 1:] += p.Xi * w_eta(chi2[:, 1:])
-        u -= self._damping * chi2  # theta(chi2_hat)
+        u, zeta = self._u, self._zeta
+        channel_model(np.ascontiguousarray(eta1, dtype=float), self.hosm.z2, np.ascontiguousarray(thrust, dtype=float),
+                      self._M, p.mass, p.J_inv, p.Xi, self._damping, p.g, zeta, u)  # zeta(chi1) M T + theta(chi2_hat)
         self.hosm.step(chi1, u, dt)
         return self.hosm.z3
 

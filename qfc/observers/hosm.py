@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from qfc.jit import kernel
 from qfc.observers.reacquire import SlopeWindow
 
 LEVANT_RECURSIVE = (3.0, 1.5, 1.1)  # lambda2, lambda1, lambda0 (thesis Ch. 3.8)
@@ -125,14 +126,12 @@ class SecondOrderDifferentiator:
                 self.z2 = slope
 
     def _step_euler(self, y: np.ndarray, u: np.ndarray | float, dt: float) -> None:
-        e = y - self.z1
-        abs_e = np.abs(e)
-        sign_e = np.sign(e)
-        cbrt = np.cbrt(abs_e)
-        z1 = self.z1 + dt * (self.z2 + self.k1 * sign_e * cbrt * cbrt)
-        z2 = self.z2 + dt * (u + self.z3 + self.k2 * sign_e * cbrt)
-        self.z3 = self.z3 + dt * (self.k3 * sign_e)
-        self.z1, self.z2 = z1, z2
+        """Explicit Euler (:func:`_euler`); new arrays each step, so estimates handed out before stay as they were."""
+        y = np.ascontiguousarray(y, dtype=float)
+        u = np.ascontiguousarray(np.broadcast_to(np.asarray(u, dtype=float), y.shape))
+        z1, z2, z3 = np.empty_like(y), np.empty_like(y), np.empty_like(y)
+        _euler(y, u, dt, self.z1, self.z2, self.z3, self.k1, self.k2, self.k3, z1, z2, z3)
+        self.z1, self.z2, self.z3 = z1, z2, z3
 
     def _step_implicit(self, y: np.ndarray, u: np.ndarray | float, h: float) -> None:
         """Backward Euler with the set-valued sign (see the module docstring)."""
@@ -148,6 +147,21 @@ class SecondOrderDifferentiator:
         self.z3 = self.z3 + h * k3 * sgn
         self.z2 = self.z2 + h * (u + self.z3 + k2 * s13)
         self.z1 = y - s13**3
+
+
+@kernel
+def _euler(y, u, dt, z1, z2, z3, k1, k2, k3, z1_next, z2_next, z3_next):  # pragma: no cover - compiled
+    """One explicit Euler step of the differentiator with input u, per vehicle and channel (e = y - z1):
+
+        z1' = z2 + k1 |e|^(2/3) sign(e),   z2' = u + z3 + k2 |e|^(1/3) sign(e),   z3' = k3 sign(e)."""
+    for v in range(y.shape[0]):
+        for c in range(y.shape[1]):
+            e = y[v, c] - z1[v, c]
+            sign_e = np.sign(e)
+            cbrt = np.cbrt(abs(e))
+            z1_next[v, c] = z1[v, c] + dt * (z2[v, c] + k1[c] * sign_e * cbrt * cbrt)
+            z2_next[v, c] = z2[v, c] + dt * (u[v, c] + z3[v, c] + k2[c] * sign_e * cbrt)
+            z3_next[v, c] = z3[v, c] + dt * (k3[c] * sign_e)
 
 
 def solve_positive_cubic(a: np.ndarray | float, b: np.ndarray | float, c: np.ndarray, iterations: int = 60,

@@ -359,6 +359,8 @@ class Supervisor:
             self._transition(int(v), EMERGENCY_LANDING, t, reason)
 
     def _check_touchdown(self, t: float, est: StateEstimate) -> None:
+        if not np.any(self.modes == EMERGENCY_LANDING):
+            return
         ls = self.landing.s
         down = ((self.modes == EMERGENCY_LANDING) & (est.xi1[:, 2] < ls.floor + ls.touchdown_height)
                 & (np.abs(est.xi2[:, 2]) < ls.touchdown_speed) & (self.landing.descent_left(t) < 0.05))

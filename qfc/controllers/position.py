@@ -42,6 +42,7 @@ from __future__ import annotations
 import numpy as np
 
 from qfc.config import Section
+from qfc.jit import kernel
 from qfc.messages import AttitudeReference, Measurement, Reference, StateEstimate
 from qfc.model import QBall2Params
 from qfc.observers.hosm import DISCRETIZATIONS, SecondOrderDifferentiator, levant_gains
@@ -56,14 +57,25 @@ def thrust_and_reference_angles(nu: np.ndarray, yaw: np.ndarray, params: QBall2P
                                 max_tilt: float) -> tuple[np.ndarray, np.ndarray]:
     """(10): main thrust u_z = m u_m (N,) and (phi*, theta*) (N, 2) from the virtual control nu (N, 3) and psi_d.
     phi*, theta* are clipped to +-max_tilt; nu_z + g is kept >= 0.1 g (never ask for a downward thrust)."""
-    nu_z_g = np.maximum(nu[:, 2] + params.g, 0.1 * params.g)
-    u_m = np.sqrt(nu[:, 0] ** 2 + nu[:, 1] ** 2 + nu_z_g**2)
-    spsi, cpsi = np.sin(yaw), np.cos(yaw)
-    tilt = np.empty((len(u_m), 2))
-    tilt[:, 0] = np.arcsin(np.minimum(np.maximum((nu[:, 0] * spsi - nu[:, 1] * cpsi) / u_m, -1.0), 1.0))
-    tilt[:, 1] = np.arctan((nu[:, 0] * cpsi + nu[:, 1] * spsi) / nu_z_g)
-    np.minimum(np.maximum(tilt, -max_tilt, out=tilt), max_tilt, out=tilt)
-    return params.mass * u_m, tilt
+    nu = np.ascontiguousarray(nu, dtype=float)
+    n = nu.shape[0]
+    thrust, tilt = np.empty(n), np.empty((n, 2))
+    _thrust_and_tilt(nu, np.ascontiguousarray(np.broadcast_to(np.asarray(yaw, dtype=float), (n,))), params.mass,
+                     params.g, max_tilt, thrust, tilt)
+    return thrust, tilt
+
+
+@kernel
+def _thrust_and_tilt(nu, yaw, mass, g, max_tilt, thrust, tilt):  # pragma: no cover - compiled
+    for v in range(nu.shape[0]):
+        nu_z_g = max(nu[v, 2] + g, 0.1 * g)
+        u_m = np.sqrt(nu[v, 0] ** 2 + nu[v, 1] ** 2 + nu_z_g**2)
+        spsi, cpsi = np.sin(yaw[v]), np.cos(yaw[v])
+        phi = np.arcsin(min(max((nu[v, 0] * spsi - nu[v, 1] * cpsi) / u_m, -1.0), 1.0))
+        theta = np.arctan((nu[v, 0] * cpsi + nu[v, 1] * spsi) / nu_z_g)
+        tilt[v, 0] = min(max(phi, -max_tilt), max_tilt)
+        tilt[v, 1] = min(max(theta, -max_tilt), max_tilt)
+        thrust[v] = mass * u_m
 
 
 class ReferenceAngleDerivatives:

@@ -22,8 +22,9 @@ from collections.abc import Sequence
 import numpy as np
 
 from qfc.config import Section
+from qfc.jit import kernel
 from qfc.messages import Measurement, StateEstimate, Wrench
-from qfc.model import QBall2Params, g_xi, w_eta
+from qfc.model import QBall2Params
 from qfc.observers.hosm import DISCRETIZATIONS, LEVANT_RECURSIVE, SecondOrderDifferentiator, levant_gains
 from qfc.registry import register
 
@@ -48,7 +49,6 @@ class FTSMO:
         gains = np.stack([levant_gains(float(d), recursive) for d in deltas], axis=1)  # (3, 6)
         self.gains_xi, self.gains_eta = gains[:, :3], gains[:, 3:]
         self.hosm = SecondOrderDifferentiator(n_vehicles, 6, gains, discretization)
-        self._gravity = np.array([0.0, 0.0, params.g])
         self._damping = np.concatenate([params.Lambda_xi, params.Lambda_eta])
         self._y = np.zeros((n_vehicles, 6))
         self._u = np.zeros((n_vehicles, 6))
@@ -69,11 +69,10 @@ class FTSMO:
 
     def step(self, meas: Measurement, wrench: Wrench, dt: float) -> StateEstimate:
         p = self.p
-        z2 = self.hosm.z2
         u, y = self._u, self._y
-        u[:, 0:3] = g_xi(meas.eta1) * (wrench.thrust / p.mass)[:, None] - self._gravity
-        u[:, 3:6] = p.J_inv * wrench.torque + p.Xi * w_eta(z2[:, 3:6])
-        u -= self._damping * z2
+        _model_input(np.ascontiguousarray(meas.eta1, dtype=float), self.hosm.z2,
+                     np.ascontiguousarray(wrench.thrust, dtype=float), np.ascontiguousarray(wrench.torque, dtype=float),
+                     p.mass, p.g, p.J_inv, p.Xi, self._damping, u)
         y[:, 0:3] = meas.position
         y[:, 3:6] = meas.eta1
         self.hosm.step(y, u, dt)
@@ -91,3 +90,21 @@ class FTSMO:
     def estimate(self) -> StateEstimate:
         h = self.hosm
         return StateEstimate(h.z1[:, 0:3], h.z2[:, 0:3], h.z3[:, 0:3], h.z1[:, 3:6], h.z2[:, 3:6], h.z3[:, 3:6])
+
+
+@kernel
+def _model_input(eta1, z2, thrust, torque, mass, g, J_inv, Xi, damping, u):  # pragma: no cover - compiled
+    """The model part of (6b) and (6e) per vehicle, into ``u`` (N, 6): g_xi(eta1) u_z / m - G - Lambda_xi xi2_hat
+    and J tau + Xi w_eta(eta2_hat) - Lambda_eta eta2_hat, on the estimated velocities ``z2`` (N, 6)."""
+    for v in range(eta1.shape[0]):
+        cphi, sphi = np.cos(eta1[v, 0]), np.sin(eta1[v, 0])
+        cth, sth = np.cos(eta1[v, 1]), np.sin(eta1[v, 1])
+        cpsi, spsi = np.cos(eta1[v, 2]), np.sin(eta1[v, 2])
+        a = thrust[v] / mass
+        u[v, 0] = (cphi * sth * cpsi + sphi * spsi) * a - damping[0] * z2[v, 0]
+        u[v, 1] = (cphi * sth * spsi - sphi * cpsi) * a - damping[1] * z2[v, 1]
+        u[v, 2] = (cphi * cth) * a - g - damping[2] * z2[v, 2]
+        p_rate, t_rate, s_rate = z2[v, 3], z2[v, 4], z2[v, 5]
+        gyro = (t_rate * s_rate, p_rate * s_rate, p_rate * t_rate)  # w_eta of (1b)
+        for c in range(3):
+            u[v, 3 + c] = J_inv[c] * torque[v, c] + Xi[c] * gyro[c] - damping[3 + c] * z2[v, 3 + c]

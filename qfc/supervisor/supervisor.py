@@ -169,6 +169,9 @@ class Supervisor:
         failed_before = self.failed.copy()
         with self._lock:
             requests, self._land_requests = self._land_requests, []
+        if (not requests and not np.any(diagnosis.alarms) and (fast is None or not np.any(fast.suspected))
+                and not np.any(self.failed) and not np.any(self.loe) and np.all(self.modes == NOMINAL)):
+            return self._nothing_to_do(ref)
         flying = self.modes < EMERGENCY_LANDING
         # 1. The gamma to accommodate.
         alarms = diagnosis.alarms
@@ -253,6 +256,16 @@ class Supervisor:
         self.switched = self.failed != failed_before
         self.last = SupervisorDecision(self.modes.copy(), self.failed.copy(), self.loe.copy(), self.margins.copy(),
                                        reference)
+        return self.last
+
+    def _nothing_to_do(self, ref: Reference) -> SupervisorDecision:
+        """:meth:`decide` when every vehicle flies nominal with nothing raised, nothing accommodated and no
+        landing asked for (the common tick): what its steps leave, without them."""
+        self._quiet[:] = 0.0
+        self._attack_since[:] = np.inf
+        self.switched = np.zeros(self.n, dtype=bool)
+        self.last = SupervisorDecision(self.modes.copy(), self.failed.copy(), self.loe.copy(), self.margins.copy(),
+                                       ref)
         return self.last
 
     def disturbance_shift(self, meas: Measurement, est: StateEstimate, fast: FaultEstimate | None,

@@ -97,6 +97,10 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
                                      "scenario's, else realistic")
     p.add_argument("--seed", type=SEED, help="random seed (noise, gusts); the same seed gives the same flight")
     p.add_argument("--gusts", action=argparse.BooleanOptionalAction, default=None, help="lab-fan wind gusts")
+    p.add_argument("--vehicle-draw", type=SEED, metavar="N",
+                   help="fly drawn vehicle N (0 = the nominal one; the profile's spreads, docs/realism.md)")
+    p.add_argument("--describe", action="store_true",
+                   help="print the plant's settings and drawn vehicle, then exit without flying")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=PORT, default=DEFAULT_PORT,
                    help=f"UDP port to bind (default {DEFAULT_PORT}; 0 picks a free one)")
@@ -272,9 +276,16 @@ def cmd_sitl(args) -> int:
                              "seed": args.seed if args.seed is not None else seed}}
     if args.gusts is not None:
         extra["disturbances"] = {"gusts": args.gusts}
+    if args.vehicle_draw is not None:
+        extra["plant"]["vehicle_draw"] = args.vehicle_draw
     from qfc.config import merge
 
     cfg = plant_config(profile, merge(overrides, extra), source)
+    if args.describe:
+        from sitl.plant import Plant
+
+        print(Plant(cfg).describe())
+        return 0
     log = args.log or Path("runs") / f"truth-{time.strftime('%Y%m%d-%H%M%S')}.csv"
     key = signing_key(args)
     from qfc.wire.mavlink import BindError

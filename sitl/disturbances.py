@@ -9,6 +9,7 @@ import numpy as np
 
 from qfc.model import QBall2Params
 from sitl.noise import NormalStreams
+from sitl.vehicle import VehicleBody
 
 _W = (0.2, 0.3, 0.4, 2.0, 3.0, 4.0)  # omega_1..omega_6 of (74), rad/s
 
@@ -65,12 +66,12 @@ class FanGusts:
     The wind speed is an Ornstein-Uhlenbeck process around ``mean_speed`` with time constant ``tau``,
     kept within [min_speed, max_speed] (the thesis measured 2.1-4.2 m/s). The wind acts through the
     model's damping terms: the drag -Lambda_xi xi2 of (1) becomes -Lambda_xi (xi2 - v_wind), i.e.
-    d_xi = drag_gain * Lambda_xi v_wind.
+    d_xi = drag_gain * Lambda_xi v_wind, with each vehicle's own (true) Lambda_xi where ``params`` is a drawn body.
     """
 
     def __init__(
         self,
-        params: QBall2Params,
+        params: QBall2Params | VehicleBody,
         noise: NormalStreams,
         mean_speed: float = 3.0,
         min_speed: float = 2.0,

@@ -8,6 +8,10 @@ the simulated world pauses with it instead of replaying the lost time at full sp
 its duration the plant tells its companion so with a few HEARTBEATs
 whose system_status is wire.FLIGHT_OVER_STATUS.
 
+A pose frame the motion-capture link does not deliver (sitl.mocap: a dropped frame, or no new frame under
+latency jitter; Plant.pose_delivered) is not sent. In lockstep the plant then steps on without an answer, on the
+command it holds (an ESC keeps its last command), as the vehicle flies on while the companion waits for a pose.
+
 The companion is bound once per flight (:class:`CommandGate`): the first valid, fresh HIL_ACTUATOR_CONTROLS
 (signed, with a key) from system id 1 fixes the address poses go to and the only address commands are taken
 from. With a key, and only then, a restarted companion (a new address) takes over once the bound one has sent
@@ -35,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from qfc.wire import frames
 from qfc.wire import mavlink as wire
 from qfc.wire.mavlink import mavlink2
 from sitl.plant import Plant, PlantConfig
@@ -235,6 +240,7 @@ class PlantServer:
         self.staged = {i: {"AT": 0.0, "END": -1.0, "VAL": 0.0} for i in range(1, 5)}
         self.stale = 0
         self.stalls = 0  # real time: times the process fell STALL_REANCHOR behind and the clock was re-anchored
+        self.poses_dropped = 0  # poses the motion-capture link did not deliver (not sent)
         self.last_command_usec = 0  # time stamp of the newest command applied
         self.steps = 0
         self._stop = False
@@ -429,9 +435,14 @@ class PlantServer:
                 time.sleep(FLIGHT_OVER_GAP)
             self.endpoint.send(msg)
 
-    def send_pose(self, k: int | None = None) -> int:
-        """Send the pose of step k (default: the current step); returns its time stamp."""
+    def send_pose(self, k: int | None = None) -> int | None:
+        """Send the pose of step k (default: the current step); returns its time stamp, or None where the link
+        did not deliver it (nothing sent)."""
         k = self.plant.k if k is None else k
+        if not self.plant.pose_delivered(k)[0]:
+            self.poses_dropped += 1
+            self._last_pose = None
+            return None
         position, eta1 = self.plant.measurement(k)
         time_usec = self.stamp(k)
         self._last_pose = wire.pose_message(time_usec, position[0], eta1[0])
@@ -461,12 +472,13 @@ class PlantServer:
         With a mocap delay of d steps, the poses of steps k+1 .. k+d are already determined before step k is
         integrated (they are samples of steps up to k), so up to ``min(d, LOCKSTEP_AHEAD)`` of them go out
         ahead: the companion computes the next command while the plant integrates, and the flight is the same,
-        bit for bit, as with strict alternation (``strict_lockstep``, or a profile without delay).
+        bit for bit, as with strict alternation (``strict_lockstep``, or a profile without delay). A pose the
+        link does not deliver is not sent and not waited for (``sent[k]`` None): step k holds the last command.
         """
         self.wait_for_peer()
         n_steps = int(round(self.cfg.duration / self.cfg.step))
         ahead = 0 if self.strict_lockstep else min(self.plant.mocap.delay_steps, LOCKSTEP_AHEAD)
-        sent: dict[int, mavlink2.MAVLink_message] = {}
+        sent: dict[int, mavlink2.MAVLink_message | None] = {}
         while self.plant.k < n_steps and not self._stop:
             k = self.plant.k
             for j in range(max(sent, default=k - 1) + 1, min(k + ahead, n_steps - 1) + 1):
@@ -477,6 +489,11 @@ class PlantServer:
                 sent[k] = self._last_pose
             t_usec = self.stamp(k)
             self.heartbeat()
+            if sent[k] is None:  # not delivered: nobody answers it; the vehicle flies on the held command
+                self.handle(self.endpoint.poll(0.0), answer_time=t_usec)
+                del sent[k]
+                self.advance()
+                continue
             waiting_since = time.monotonic()
             last_resend = waiting_since
             while not self._stop and t_usec not in self.pending:
@@ -488,7 +505,8 @@ class PlantServer:
                 if now - last_resend > LOCKSTEP_RESEND:
                     last_resend = now
                     for j in sorted(sent):
-                        self.endpoint.send(sent[j])
+                        if sent[j] is not None:
+                            self.endpoint.send(sent[j])
             if self._stop:
                 break
             self.apply(self.pending.pop(t_usec))
@@ -529,6 +547,9 @@ class PlantServer:
 
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         rc = 0
+        # The frame conversions are compiled kernels (qfc.jit): load them before the clock can start, not in the
+        # first step (numba's start-up is 0.8-1.5 s on a slow machine; a real-time plant fell that far behind).
+        frames.quaternion_ned_to_euler(frames.euler_to_quaternion_ned(np.zeros((1, 3))))
         try:
             if self.verbose:
                 mode = "lockstep" if self.lockstep else "real time"
@@ -536,6 +557,9 @@ class PlantServer:
                 print(f"[sitl] {self.cfg.profile} profile, {mode}, listening on "
                       f"{self.endpoint.address[0]}:{self.endpoint.address[1]} ({signed} MAVLink 2), "
                       f"{self.cfg.duration:g} s, seed {self.cfg.seed}", flush=True)
+                if self.cfg.realism:  # what this plant flies beyond the model (sitl/plant.py Plant.describe)
+                    for line in self.plant.describe().splitlines():
+                        print(f"[sitl] {line}", flush=True)
             (self.run_lockstep if self.lockstep else self.run_realtime)()
             if not self._stop:
                 self.flight_over()
@@ -551,5 +575,6 @@ class PlantServer:
             print(f"[sitl] {self.steps} steps to t={self.plant.t:.3f} s; truth log {self.log.path} "
                   f"({self.log.rows_written} rows); companion {_fmt(self.gate.companion)}; wire: "
                   f"{self.endpoint.counters.summary()} stale_answers={self.stale} stalls={self.stalls} "
-                  f"rebinds={self.gate.rebinds}", flush=True)
+                  f"rebinds={self.gate.rebinds}"
+                  f"{f' poses_dropped={self.poses_dropped}' if self.plant.mocap.lossy else ''}", flush=True)
         return rc

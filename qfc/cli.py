@@ -127,6 +127,12 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true", help="real-time mode (the plant steps on the wall clock)")
     p.add_argument("--idle-timeout", type=SECONDS, default=5.0,
                    help="stop after this many seconds without a pose (default 5)")
+    p.add_argument("--priority", type=int, choices=range(0, 100), metavar="0-99",
+                   help="SCHED_FIFO priority of the loop (default: the config's [loop] priority, 0 = normal "
+                        "scheduling); refused quietly without CAP_SYS_NICE")
+    p.add_argument("--cpu", type=int, help="pin the loop to this CPU (default: the config's [loop] cpu, -1 = any)")
+    p.add_argument("--stage-times", type=Path, metavar="FILE",
+                   help="write the per-stage tick durations (median, p99, p99.9, max) as JSON at exit")
     _add_key(p)
     add_telemetry_options(p, "companion")
 
@@ -335,10 +341,17 @@ def cmd_fly(args) -> int:
     from qfc.wire.mavlink import BindError
 
     stack, duration = build_stack(args.scenario, args.config, args.trajectory)
+    if args.priority is not None or args.cpu is not None:
+        from dataclasses import replace
+
+        ls = stack.loop_settings
+        stack.loop_settings = replace(ls, priority=ls.priority if args.priority is None else args.priority,
+                                      cpu=ls.cpu if args.cpu is None else args.cpu)
     key = signing_key(args)
     try:
         companion = Companion(stack, args.plant, lockstep=not args.realtime, bind=("127.0.0.1", args.port),
-                              duration=args.duration or duration, idle_timeout=args.idle_timeout, signing=key)
+                              duration=args.duration or duration, idle_timeout=args.idle_timeout, signing=key,
+                              stage_times=args.stage_times)
     except BindError as exc:
         raise bind_error_option(exc, "--port") from None
     from qfc.telemetry.options import attach_companion_telemetry, close_all

@@ -40,7 +40,9 @@ from qfc.messages import (
 from qfc.model import QBall2Params, mixer_matrix
 from qfc.observers.reacquire import REACQUIRE_WINDOW
 from qfc.pose_gate import PoseGate
+from qfc.realtime import LoopRuntime, LoopSettings
 from qfc.supervisor.landing import trajectory_centre
+from qfc.timing import LatencyRecord, StageTimes
 from qfc.wire import mavlink as wire
 from qfc.wire.frames import YawUnwrapper
 from qfc.wire.mavlink import mavlink2
@@ -91,7 +93,7 @@ class FlightStack:
     """Observer, controllers and allocation for N vehicles, built by name from a companion config."""
 
     def __init__(self, config: dict[str, Any], source: str, params: QBall2Params, n_vehicles: int = 1,
-                 dt: float = 0.002):
+                 dt: float = 0.002, quiet: bool = False):
         self.p = params
         self.n = n_vehicles
         self.dt_nominal = dt
@@ -120,7 +122,7 @@ class FlightStack:
             self.supervisor.trajectory_centre = trajectory_centre(self.trajectory)
         check = getattr(self.diagnoser, "companion_warnings", None)
         self.warnings: list[str] = check(config) if check is not None else []
-        for text in self.warnings:
+        for text in self.warnings if not quiet else ():
             print(f"qfc: warning: {text}", file=sys.stderr, flush=True)
         self.modules = {k: root.sub(k).string("type") for k in MODULE_SECTIONS + OPTIONAL_SECTIONS if k in config}
         self.config, self.source = config, source  # as loaded (telemetry's status queryable reports them)
@@ -139,6 +141,8 @@ class FlightStack:
         self._holding = False  # the last tick was the failsafe's
         self.gap = False  # the last step was longer than GAP_PERIODS periods
         self.reacquisitions = 0  # gaps after which the estimators started again from the poses
+        self.stages = StageTimes()  # per-stage durations of the ticks the caller opens (qfc.timing)
+        self.loop_settings = LoopSettings.from_config(root.sub("loop"))  # what the real-time loop asks of the OS
 
     def _advance(self, t: float) -> float:
         """The step from the last tick to sim time t (clamped to 1e-5 .. GAP_PERIODS periods); t becomes the last
@@ -163,15 +167,20 @@ class FlightStack:
         dt = self._advance(meas.t)
         if self.gap:
             self._reacquire()
+        stages = self.stages
         est = self.observer.step(meas, self.applied, dt)
         self._holding = False
         self._disturbance.update(est, dt)
+        stages.mark("observer")
         # The diagnosers see the measurement (and the estimate) and the thrusts the rotors were expected to
         # deliver over the last step if healthy (the rotor model's output for the commands sent).
         expected = self.rotor_model.thrust
         diagnosis = self.diagnoser.step(meas, est, expected, dt) if self.diagnoser is not None else None
+        stages.mark("diagnoser")
         fast = self.fault_estimator.step(meas, expected, dt) if self.fault_estimator is not None else None
+        stages.mark("fault_estimator")
         ref = self.trajectory.evaluate(meas.t)
+        stages.mark("trajectory")
         sup, decision = self.supervisor, None
         if sup is not None:
             if self._fault_picture is not None and (meas.t < self.fault_picture_until or (
@@ -187,14 +196,18 @@ class FlightStack:
             if shift is not None:
                 self.observer.shift_disturbance(shift)
                 est = self.observer.estimate()
+            stages.mark("supervisor")
         att = self.position.step(ref, est, meas, dt)
+        stages.mark("position")
         wrench, rotors = self._allocate(att, est, meas, dt)
         if thrust_scale is not None:
             rotors.thrust *= thrust_scale
         self._guard(rotors)
         if sup is not None:
             sup.monitor(att, est, meas, dt)
+        stages.mark("monitor")
         self._deliver(rotors, sup.loe if decision is not None else None)
+        stages.mark("rotor_model")
         return TickRecord(meas, ref, est, att, wrench, rotors, diagnosis, fast, decision)
 
     def coasted_measurement(self, t: float) -> Measurement:
@@ -240,11 +253,13 @@ class FlightStack:
         """Attitude law, the supervisor's constraint (Algorithm 3 where a rotor has failed) and allocation (on
         the rotors left, where one is given up)."""
         torque = self.attitude.step(att, est, meas, dt)
+        self.stages.mark("attitude")
         sup = self.supervisor
         if sup is not None:
             torque = sup.constrain(torque)
         wrench = Wrench(att.thrust, torque)
         rotors = self.allocation.step(wrench) if sup is None else sup.allocate(self.allocation, wrench, meas.t)
+        self.stages.mark("allocation")
         return wrench, rotors
 
     def freeze_fault_picture(self, until: float, limit: float | None = None) -> None:
@@ -277,6 +292,18 @@ class FlightStack:
             delivered = delivered * (1.0 - loe)
         applied = delivered @ self._MT
         self.applied = Wrench(applied[:, 0], applied[:, 1:4])
+
+
+def warm_up(stack: FlightStack, ticks: int = 3) -> None:
+    """Run every compiled kernel of ``stack``'s modules once (qfc.jit), on a spare stack of the same config fed a
+    vehicle resting at the origin, so that numba's start-up and the loading of the cached kernels (0.8-1 s on a
+    slow machine) happen before the first pose and not in its tick."""
+    from qfc.wire import frames
+
+    frames.quaternion_ned_to_euler(frames.euler_to_quaternion_ned(np.zeros((1, 3))))  # the pose's decoding
+    spare = FlightStack(stack.config, stack.source, stack.p, 1, stack.dt_nominal, quiet=True)
+    for k in range(ticks):
+        spare.step(Measurement(k * stack.dt_nominal, np.zeros((1, 3)), np.zeros((1, 3))))
 
 
 class DisturbanceMean:
@@ -327,45 +354,6 @@ class Reacquisition:
         return t - self.t0 >= self.duration
 
 
-class LatencyRecord:
-    """Latencies of a whole flight in constant memory: a histogram of 1 us bins up to ``HISTOGRAM_S`` (longer
-    ones in an overflow bin; the maximum kept exactly) for the quantiles at exit, and a ring of the last
-    ``RECENT`` values for live telemetry (read from other threads: a copy, never an iteration). A list of every
-    latency grew by one float per tick (28 MiB over 30 min at 500 Hz)."""
-
-    HISTOGRAM_S = 0.1
-    RECENT = 200
-
-    def __init__(self) -> None:
-        self.counts = np.zeros(int(round(self.HISTOGRAM_S * 1e6)) + 1, dtype=np.int64)  # last bin: overflow
-        self.n = 0
-        self.max = 0.0
-        self._ring = np.zeros(self.RECENT)
-
-    def add(self, seconds: float) -> None:
-        self.counts[min(max(int(seconds * 1e6), 0), len(self.counts) - 1)] += 1
-        self._ring[self.n % self.RECENT] = seconds
-        self.n += 1
-        self.max = max(self.max, seconds)
-
-    def __len__(self) -> int:
-        return self.n
-
-    def recent(self) -> np.ndarray:
-        """The last (at most RECENT) latencies, oldest first, seconds."""
-        ring, n = self._ring.copy(), self.n
-        if n < self.RECENT:
-            return ring[:n]
-        return np.roll(ring, -(n % self.RECENT))
-
-    def quantile(self, q: float) -> float:
-        """The q-quantile in seconds, to the bin (1 us); inf if it lies in the overflow bin."""
-        if self.n == 0:
-            return float("nan")
-        index = int(np.searchsorted(np.cumsum(self.counts), q * self.n, side="left"))
-        return float("inf") if index >= len(self.counts) - 1 else (index + 0.5) * 1e-6
-
-
 class LoopStats:
     """Loop health: latency from pose received to thrust sent, and missed deadlines."""
 
@@ -376,8 +364,11 @@ class LoopStats:
         self.missed = 0
         self.skipped_poses = 0
         self.ticks = 0
+        self.first_tick: tuple[float, float] | None = None  # (perf_counter, process CPU) at the first tick
 
     def record(self, latency: float) -> None:
+        if self.first_tick is None:
+            self.first_tick = (time.perf_counter(), time.process_time())
         self.ticks += 1
         self.latencies.add(latency)
         if latency > self.period:
@@ -388,10 +379,14 @@ class LoopStats:
         if not len(lat):
             return "no ticks"
         wait = f" plant_turnaround_us median={self.waits.quantile(0.5) * 1e6:.0f}" if len(self.waits) else ""
+        flight = ""
+        if self.first_tick is not None:  # start-up (imports, kernels, the wait for the plant) left out
+            flight = (f" flight_wall_s={time.perf_counter() - self.first_tick[0]:.3f} "
+                      f"flight_cpu_s={time.process_time() - self.first_tick[1]:.3f}")
         return (
             f"ticks={self.ticks} latency_us median={lat.quantile(0.5) * 1e6:.0f} "
             f"p99={lat.quantile(0.99) * 1e6:.0f} max={lat.max * 1e6:.0f}{wait} missed_deadlines={self.missed} "
-            f"skipped_poses={self.skipped_poses}"
+            f"skipped_poses={self.skipped_poses}{flight}"
         )
 
 
@@ -408,8 +403,10 @@ class Companion:
         idle_timeout: float = 5.0,
         verbose: bool = True,
         signing: bytes | None = None,
+        stage_times: Path | None = None,
     ):
         self.stack = stack
+        self.stage_times = stage_times  # where to write the per-stage tick durations at exit (JSON), if anywhere
         self.lockstep = lockstep
         self.duration = duration
         self.idle_timeout = idle_timeout
@@ -443,6 +440,7 @@ class Companion:
         self._last_hold_tick = -np.inf  # perf_counter time of the last real-time failsafe tick
         self.flight_over = False  # the plant said so (HEARTBEAT system_status FLIGHT_OVER_STATUS)
         self._reacquire: Reacquisition | None = None  # poses back after the failsafe: the offset decaying
+        self.runtime = LoopRuntime(stack.loop_settings)  # garbage collection, scheduling class, CPU (qfc.realtime)
 
     def heartbeat(self) -> None:
         now = time.monotonic()
@@ -463,7 +461,10 @@ class Companion:
         A rejected pose changes nothing (clock, yaw unwrapper, observer); in lockstep, where the plant waits for
         an answer to every pose, one with a plausible time stamp is still answered, from a coasted measurement
         (FlightStack.coasted_measurement) or, once the loss is the failsafe's, from the failsafe law."""
+        stages = self.stack.stages
+        stages.start()
         pose = wire.decode_pose(msg)
+        stages.mark("decode")
         if pose is None:
             self.endpoint.counters["nonfinite"] += 1
             return False
@@ -477,6 +478,7 @@ class Companion:
                 self.endpoint.counters["time_backwards"] += 1
             return False
         reason = self.gate.check(pose, received)
+        stages.mark("gate")
         if reason is not None:
             self.gate.reject(reason)
             self.endpoint.counters["nonfinite" if reason == "nonfinite" else "out_of_range"] += 1
@@ -507,6 +509,7 @@ class Companion:
             meas = self._reacquire.blend(meas)
             if self._reacquire.done(meas.t):
                 self._reacquire = None
+        stages.mark("frames")
         record = self.stack.step(meas, fs.thrust_scale(meas.t) if fs.mode == LANDED else None)
         self.armed = True
         self._answer(record, pose.time_usec, received)
@@ -585,10 +588,14 @@ class Companion:
                 self.stats.waits.add(received - self.last_sent)
         self.endpoint.send(answer)
         self.last_sent = time.perf_counter()
+        stages = self.stack.stages
+        stages.mark("encode")
         if from_pose:
             self.stats.record(self.last_sent - received)
         for tap in self.taps:
             tap(record)
+        stages.mark("telemetry")
+        stages.finish()
         self._log_events()
 
     def _log_events(self) -> None:
@@ -618,6 +625,11 @@ class Companion:
                 mods = ", ".join(f"{k}={v}" for k, v in self.stack.modules.items())
                 print(f"[fly] {'lockstep' if self.lockstep else 'real time'} with plant at "
                       f"{self.endpoint.peer[0]}:{self.endpoint.peer[1]}; {mods}", flush=True)
+            warm_up(self.stack)
+            self.runtime.enter()
+            started_wall = time.perf_counter()  # the idle timeout counts from here, not from before the warm-up
+            if self.verbose and self.runtime.notes:
+                print(f"[fly] loop: {'; '.join(self.runtime.notes)}", flush=True)
             while not self._stop:
                 if not self.armed:
                     self.hello()
@@ -642,6 +654,8 @@ class Companion:
                             self.stats.skipped_poses += i
                             self.stats.missed += i
                             break
+                if poses:
+                    self.runtime.between_ticks()
                 now = time.perf_counter()
                 if not self.lockstep:
                     self.failsafe_tick(now)
@@ -666,6 +680,7 @@ class Companion:
                         self.last_time_usec * 1e-6 >= self.duration - 1.5 * self.stack.dt_nominal:
                     break
         finally:
+            self.runtime.exit()
             for s, h in old.items():
                 signal.signal(s, h)
             # Disarm on the way out so that a real-time plant does not keep the last thrust; it answers no pose.
@@ -679,7 +694,29 @@ class Companion:
             print(f"[fly] pose gate: {self.gate.summary()} coasted={self.coasted}; failsafe: "
                   f"activations={fs.activations} ticks={fs.ticks} longest_loss_s={fs.longest_loss:.3f} "
                   f"mode={fs.mode or 'none'} late_answers={self.late_answers}", flush=True)
+            if self.runtime.s.gc == "between_ticks":
+                print(f"[fly] garbage collections between ticks (generations 0/1/2): "
+                      f"{'/'.join(map(str, self.runtime.collections))}", flush=True)
+        if self.stage_times is not None:
+            self._write_stage_times(self.stage_times)
         return rc
+
+    def _write_stage_times(self, path: Path) -> None:
+        """The per-stage durations (qfc.timing) with the loop statistics, as JSON; a write error is reported, not
+        raised (the flight is over)."""
+        import json
+
+        stats = self.stats
+        doc = {"stages": self.stack.stages.table(), "ticks": stats.ticks, "missed_deadlines": stats.missed,
+               "skipped_poses": stats.skipped_poses, "period_s": stats.period,
+               "latency_us": {"median": stats.latencies.quantile(0.5) * 1e6,
+                              "p99": stats.latencies.quantile(0.99) * 1e6, "max": stats.latencies.max * 1e6},
+               "lockstep": self.lockstep, "modules": self.stack.modules, "loop": self.runtime.notes,
+               "gc_collections": self.runtime.collections}
+        try:
+            path.write_text(json.dumps(doc, indent=1) + "\n")
+        except OSError as exc:
+            print(f"[fly] could not write the stage times to {path}: {exc.strerror or exc}", flush=True)
 
     def _poll_timeout(self) -> float:
         """How long the loop may wait for datagrams: until the next failsafe tick is due in real time."""

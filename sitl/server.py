@@ -236,6 +236,7 @@ class PlantServer:
         self.command = np.zeros((1, 4))
         self.armed = False
         self.last_command_wall = -np.inf
+        self._flight_started: tuple[float, float] | None = None  # (monotonic, process CPU) at the first command
         self.last_heartbeat = 0.0
         self.staged = {i: {"AT": 0.0, "END": -1.0, "VAL": 0.0} for i in range(1, 5)}
         self.stale = 0
@@ -476,6 +477,7 @@ class PlantServer:
         link does not deliver is not sent and not waited for (``sent[k]`` None): step k holds the last command.
         """
         self.wait_for_peer()
+        self._flight_started = (time.monotonic(), time.process_time())
         n_steps = int(round(self.cfg.duration / self.cfg.step))
         ahead = 0 if self.strict_lockstep else min(self.plant.mocap.delay_steps, LOCKSTEP_AHEAD)
         sent: dict[int, mavlink2.MAVLink_message | None] = {}
@@ -514,7 +516,15 @@ class PlantServer:
             self.advance()
 
     def run_realtime(self) -> None:
+        """The plant steps on the wall clock from the first command of a companion (the flight's time, and the
+        scenario's faults with it, count from there: a companion's start-up, seconds on a slow machine, does not
+        eat into the flight), whether or not later commands come."""
         n_steps = int(round(self.cfg.duration / self.cfg.step))
+        self.wait_for_peer()
+        self.last_command_wall = time.monotonic()
+        self._flight_started = (time.monotonic(), time.process_time())
+        if self.verbose:
+            print(f"[sitl] companion {_fmt(self.gate.companion)}: the flight's clock starts", flush=True)
         start = time.monotonic()
         while self.plant.k < n_steps and not self._stop:
             self.handle(self.endpoint.poll(0.0))
@@ -540,6 +550,14 @@ class PlantServer:
                 if remaining <= 0:
                     break
                 self.handle(self.endpoint.poll(remaining))
+
+    def _flight_time(self) -> str:
+        """`` flight_wall_s=W flight_cpu_s=C``: wall and CPU seconds from the companion's first command to the end
+        (start-up and the wait for a companion left out), or nothing if the flight never started."""
+        if self._flight_started is None:
+            return ""
+        wall, cpu = time.monotonic() - self._flight_started[0], time.process_time() - self._flight_started[1]
+        return f" flight_wall_s={wall:.3f} flight_cpu_s={cpu:.3f}"
 
     def run(self) -> int:
         def on_signal(signum, frame):
@@ -576,5 +594,6 @@ class PlantServer:
                   f"({self.log.rows_written} rows); companion {_fmt(self.gate.companion)}; wire: "
                   f"{self.endpoint.counters.summary()} stale_answers={self.stale} stalls={self.stalls} "
                   f"rebinds={self.gate.rebinds}"
-                  f"{f' poses_dropped={self.poses_dropped}' if self.plant.mocap.lossy else ''}", flush=True)
+                  f"{f' poses_dropped={self.poses_dropped}' if self.plant.mocap.lossy else ''}"
+                  f"{self._flight_time()}", flush=True)
         return rc

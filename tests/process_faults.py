@@ -120,7 +120,7 @@ class RealtimeHover:
     plant: Child
     fly: Child
     log: Path
-    started: float  # monotonic time the plant started its clock (its "listening" line)
+    started: float | None  # monotonic time the plant started its clock (None: not yet seen, see sim_time)
     relay: PoseRelay | None = None
     children: list[Child] = field(default_factory=list)  # companions killed by restart_companion (first), spares
     fly_command: list[str] = field(default_factory=list)  # the companion's `qfc` arguments
@@ -146,8 +146,26 @@ class RealtimeHover:
         return t_kill
 
     def sim_time(self) -> float:
-        """About the plant's sim time now (it steps on the wall clock from its start)."""
+        """About the plant's sim time now: a real-time plant steps on the wall clock from the companion's first
+        command (its "the flight's clock starts" line, waited for here the first time)."""
+        if self.started is None:
+            self._clock_seen.wait(120.0)
+            if self.started is None:
+                raise TimeoutError("the plant's flight clock never started (no companion command)")
         return time.monotonic() - self.started
+
+    def __post_init__(self) -> None:
+        self._clock_seen = threading.Event()
+        if self.started is None:  # note the moment the plant says its clock starts, whenever sim_time is asked
+            threading.Thread(target=self._watch_clock, daemon=True).start()
+
+    def _watch_clock(self) -> None:
+        try:
+            self.plant.wait_for(CLOCK_STARTS, 120.0)
+            self.started = time.monotonic()
+        except (TimeoutError, RuntimeError):
+            pass
+        self._clock_seen.set()
 
     def wait_until(self, t: float) -> None:
         """Sleep until the plant's sim time is about ``t``."""
@@ -164,6 +182,9 @@ class RealtimeHover:
             self.relay.close()
 
 
+CLOCK_STARTS = re.compile(r"the flight's clock starts")
+
+
 def start_realtime_hover(log: Path, duration: float, relay: bool = False, fly_args: tuple[str, ...] = (),
                          echo: bool = False, scenario: str = "hover", realtime: bool = True,
                          plant_args: tuple[str, ...] = ()) -> RealtimeHover:
@@ -172,7 +193,7 @@ def start_realtime_hover(log: Path, duration: float, relay: bool = False, fly_ar
     ``plant_args`` / ``fly_args``: more arguments of `qfc sitl` / `qfc fly` (a key, telemetry)."""
     common = [*(["--realtime"] if realtime else []), "--scenario", scenario, "--duration", str(duration)]
     plant, port = start_plant([*common, "--log", str(log), *plant_args], echo=echo)
-    started = time.monotonic()
+    started = None if realtime else time.monotonic()
     the_relay = None
     try:
         the_relay = PoseRelay(port) if relay else None

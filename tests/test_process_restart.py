@@ -47,10 +47,10 @@ from tests.support import counters, last_line
 
 PLANT = plant_config("realistic")  # the hover scenario's profile
 KILL_AT = 7.0  # s of sim time: hovering at 0.7 m since about 5 s
-SPARE_AT = 5.0  # s: the standby companion starts (it needs up to 0.85 s to say hello)
+SPARE_AT = 2.0  # s: the standby companion starts (it needs 0.85-4 s to say hello, by the machine; waited for)
 RESTART_FLIGHT = 14.0  # s: a pick-up from the floor overshoots to 0.9 m and settles within 4 s
 STANDBY_FLIGHT = 11.0
-NO_KEY_FLIGHT = 10.0  # the refused companion gives up after its 5 s idle timeout, at about 12.5 s
+NO_KEY_FLIGHT = 13.0  # the restarted companion says hello 1-4 s after the kill (by the machine), then is refused
 REBOUND = re.compile(r"companion re-bound: (\S+) -> (\S+) ")
 BOUND = re.compile(r"companion (\S+); wire:")
 SITL_TIME = re.compile(r"\[sitl t=\s*([\d.]+)\]")
@@ -210,6 +210,7 @@ def test_a_standby_companion_catches_the_vehicle_before_the_floor(hover_flight, 
     flight = hover_flight(STANDBY_FLIGHT, fly_args=(*key, "--config", "baseline"), plant_args=key)
     flight.wait_until(SPARE_AT)
     spare = flight.spare_companion()
+    flight.plant.wait_for(re.compile("refusing commands from"), 30.0)  # the standby is up and saying hello
     flight.wait_until(KILL_AT)
     t_kill = flight.restart_companion(spare)
     assert flight.finish(60) == (0, 0), (flight.plant.output[-2000:], flight.fly.output[-2000:])

@@ -325,6 +325,9 @@ class Supervisor:
         """The allocation for this tick's decision, slew-limited at hand-overs and spun down after touchdown."""
         self._handover_start[self.switched] = t
         out = allocation.step(wrench, 1.0 - self.loe, self.failed)
+        if t - self._handover_start.max() >= self.s.handover_time and np.isnan(self.touchdown).all():
+            self._last_thrust = out.thrust.copy()  # no hand-over under way, no touchdown: nothing to shape
+            return out
         moving = np.flatnonzero((t - self._handover_start < self.s.handover_time) & ~np.isnan(self._last_thrust[:, 0]))
         if moving.size:
             limit = self.s.handover_rate * self.dt
@@ -345,6 +348,9 @@ class Supervisor:
         fresh = np.isnan(self.margins)
         self.margins = np.where(fresh, raw, self.margins + a * (raw - self.margins))
         failed = self.failed > 0
+        if not failed.any():  # (69) is NaN, (71) is not acted on: no violation
+            self._violated[:] = 0.0
+            return
         bad69 = failed & (self.margins[:, 0] < -s.tolerance_69)
         bad71 = failed & np.any(self.margins[:, 1:] < -s.tolerance_71, axis=1)
         self._violated = np.where(bad69 | bad71, self._violated + dt, 0.0)

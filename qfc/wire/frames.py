@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from qfc.jit import kernel
+
 _FLIP = np.array([1.0, -1.0, -1.0])
 
 
@@ -38,29 +40,42 @@ def euler_to_ned(eta1: np.ndarray) -> np.ndarray:
 
 def euler_to_quaternion_ned(eta1: np.ndarray) -> np.ndarray:
     """Thesis Euler angles (phi, theta, psi), (N, 3) -> wire quaternion (w, x, y, z) of FRD in NED, (N, 4)."""
-    half = 0.5 * (eta1 * _FLIP)
-    c = np.cos(half)
-    s = np.sin(half)
-    cr, cp, cy = c[:, 0], c[:, 1], c[:, 2]
-    sr, sp, sy = s[:, 0], s[:, 1], s[:, 2]
+    eta1 = np.ascontiguousarray(eta1, dtype=float)
     q = np.empty((len(eta1), 4))
-    q[:, 0] = cr * cp * cy + sr * sp * sy
-    q[:, 1] = sr * cp * cy - cr * sp * sy
-    q[:, 2] = cr * sp * cy + sr * cp * sy
-    q[:, 3] = cr * cp * sy - sr * sp * cy
+    _euler_to_quaternion(eta1, q)
     return q
 
 
 def quaternion_ned_to_euler(q_wxyz: np.ndarray) -> np.ndarray:
     """Wire quaternion (w, x, y, z), (N, 4) -> thesis Euler angles (phi, theta, psi), psi in (-pi, pi]."""
-    w, x, y, z = q_wxyz[:, 0], q_wxyz[:, 1], q_wxyz[:, 2], q_wxyz[:, 3]
+    q_wxyz = np.ascontiguousarray(q_wxyz, dtype=float)
     eta1 = np.empty((len(q_wxyz), 3))
-    eta1[:, 0] = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    eta1[:, 1] = -np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
-    eta1[:, 2] = -np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    # -(-pi) would give +pi at the branch cut's other side; keep psi in (-pi, pi].
-    eta1[:, 2] = np.where(eta1[:, 2] <= -np.pi, eta1[:, 2] + 2 * np.pi, eta1[:, 2])
+    _quaternion_to_euler(q_wxyz, eta1)
     return eta1
+
+
+@kernel
+def _euler_to_quaternion(eta1, q):  # pragma: no cover - compiled
+    """Z-Y-X angles of NED/FRD (phi, -theta, -psi) -> (w, x, y, z)."""
+    for v in range(eta1.shape[0]):
+        cr, sr = np.cos(0.5 * eta1[v, 0]), np.sin(0.5 * eta1[v, 0])
+        cp, sp = np.cos(0.5 * -eta1[v, 1]), np.sin(0.5 * -eta1[v, 1])
+        cy, sy = np.cos(0.5 * -eta1[v, 2]), np.sin(0.5 * -eta1[v, 2])
+        q[v, 0] = cr * cp * cy + sr * sp * sy
+        q[v, 1] = sr * cp * cy - cr * sp * sy
+        q[v, 2] = cr * sp * cy + sr * cp * sy
+        q[v, 3] = cr * cp * sy - sr * sp * cy
+
+
+@kernel
+def _quaternion_to_euler(q, eta1):  # pragma: no cover - compiled
+    for v in range(q.shape[0]):
+        w, x, y, z = q[v, 0], q[v, 1], q[v, 2], q[v, 3]
+        eta1[v, 0] = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+        eta1[v, 1] = -np.arcsin(min(max(2.0 * (w * y - z * x), -1.0), 1.0))
+        psi = -np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        # -(-pi) would give +pi at the branch cut's other side; keep psi in (-pi, pi].
+        eta1[v, 2] = psi + 2 * np.pi if psi <= -np.pi else psi
 
 
 class YawUnwrapper:

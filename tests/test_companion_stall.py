@@ -130,3 +130,36 @@ def test_a_companion_started_in_flight_waits_before_it_diagnoses(params):
     position = np.column_stack([flight.truth[a] for a in "xyz"])
     assert np.linalg.norm(position[flight.truth["t"] > 12.0] - HOVER, axis=1).max() < 0.05
     assert flight.companion.stack.diagnoser.first_t == pytest.approx(7.0)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_loop_that_flies_a_third_of_its_poses_gives_no_healthy_rotor_up(seed):
+    """A real-time loop slower than the pose rate flies every k-th pose (the newest; the stamps are the plant's
+    period apart). In this process: each pose flown with probability 0.35, the plant holding the last command
+    otherwise. Before, the fast estimator ran its one-period gains on k-period steps and gave up a healthy rotor
+    at its arming (rotor 2 at 6.7 s for seed 1, rotor 4 at 7.0 s for seed 2) and the landing tipped the vehicle
+    (1.4 and 3.3 m off); with gains per step length it gives nothing up (0.6-0.7 m off at worst over 20 s: the
+    control laws at an effective 175 Hz with jitter; at a quarter of the poses the baseline itself is lost)."""
+    from qfc.messages import Measurement
+    from qfc.sim import build
+    from qfc.wire import mavlink as wire
+    from qfc.wire.frames import YawUnwrapper
+    from sitl.dynamics import XI1
+
+    plant, stack = build("hover", [seed], 10.0)
+    rng = np.random.default_rng(100 + seed)
+    unwrap, command = YawUnwrapper(1), np.zeros((1, 4))
+    worst = 0.0
+    for k in range(int(round(plant.cfg.duration / plant.cfg.step))):
+        position, eta1 = wire.quantized_pose(*plant.measurement())
+        eta1[:, 2] = unwrap.step(eta1[:, 2])
+        if k < 10 or rng.random() < 0.35:
+            record = stack.step(Measurement(round(plant.t * 1e6) * 1e-6, position, eta1))
+            command = wire.quantized_thrust(record.rotors.thrust, plant.cfg.vehicle.T_max)
+        plant.thrust_cmd = command
+        plant.step(command)
+        if plant.t > 6.0:
+            worst = max(worst, float(np.linalg.norm(plant.state[0, XI1] - np.asarray(HOVER))))
+    given_up = [e for e in stack.supervisor.events if e[2] in ("rotor_failure", "emergency_landing")]
+    assert not given_up, given_up
+    assert worst < 1.0, worst

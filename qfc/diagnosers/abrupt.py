@@ -53,6 +53,7 @@ from qfc.model import QBall2Params, mixer_matrix
 from qfc.observers.reacquire import SlopeWindow
 from qfc.registry import register
 
+MAX_STEP_PERIODS = 10  # steps up to this many periods get their own gains (the loop clamps longer ones: a gap)
 HYPOTHESES: tuple[tuple[int, ...], ...] = tuple((i,) for i in range(4)) + tuple(combinations(range(4), 2))
 MEMBERS = np.array([[i in h for i in range(4)] for h in HYPOTHESES])  # (H, 4) bool
 KEYS = {"type", "measurement_sigma", "jerk_sigma", "disturbance_sigma", "baseline_delay", "baseline_window",
@@ -90,8 +91,18 @@ class AbruptChangeEstimator:
         self.p = params
         self.n = n_vehicles
         self.dt = dt
-        self.K, var = kalman_gains(dt, np.asarray(measurement_sigma, float), np.asarray(jerk_sigma, float))
-        self.weights = 1.0 / (var + np.asarray(disturbance_sigma, float) ** 2)  # (4,) W of the GLR
+        # Gains and GLR weights for steps of 1 .. MAX_STEP_PERIODS periods: a real-time loop that misses deadlines
+        # flies every k-th pose (the poses are stamped on the plant's period), and the gains of one period on a
+        # k-period step mistook the model's own prediction error for a fault (measured: a hover flying 25-35 % of
+        # its poses gave up a healthy rotor at the arming, 6 s, and was lost).
+        sigma_m, sigma_j = np.asarray(measurement_sigma, float), np.asarray(jerk_sigma, float)
+        disturbance = np.asarray(disturbance_sigma, float) ** 2
+        self._gains, self._weights = [], []
+        for k in range(1, MAX_STEP_PERIODS + 1):
+            gains, var = kalman_gains(k * dt, sigma_m, sigma_j)
+            self._gains.append(gains)
+            self._weights.append(1.0 / (var + disturbance))
+        self.K, self.weights = self._gains[0], self._weights[0]  # (4, 3), (4,) of the last step
         self._delay = max(1, int(round(baseline_delay / dt)))
         self._window = max(1, int(round(baseline_window / dt)))
         self._history = np.zeros((n_vehicles, self._delay + self._window, 4))  # ring buffer of calm delta
@@ -162,6 +173,8 @@ class AbruptChangeEstimator:
         if phase == "anchor":
             x[:, :, 0] = y
             return x[:, :, 2], zeta
+        periods = min(max(int(round(dt / self.dt)), 1), MAX_STEP_PERIODS)
+        self.K, self.weights = self._gains[periods - 1], self._weights[periods - 1]
         _predict_correct(x, y, accel, self.K, dt)
         if phase:  # inside the window: delta held
             x[:, :, 2] = self._held_delta

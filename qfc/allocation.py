@@ -88,16 +88,14 @@ class InverseMixer:
         (:func:`_inverse_mixer`; the collective rule's refit, rare, in :func:`fit_collective`)."""
         n = len(u_z)
         effectiveness = np.ones((n, 4)) if e is None else np.ascontiguousarray(e, dtype=float)
-        thrust, outside, alpha = np.empty((n, 4)), np.empty(n, dtype=np.bool_), np.empty(n)
-        _inverse_mixer(np.ascontiguousarray(u_z, dtype=float), np.ascontiguousarray(tau, dtype=float),
-                       effectiveness, self.M_inv, self.T_max, self.saturation == "clip", thrust, outside, alpha)
+        thrust, outside, moments = np.empty((n, 4)), np.empty(n, dtype=np.bool_), np.empty((n, 4))
+        u_z = np.ascontiguousarray(u_z, dtype=float)
+        _inverse_mixer(u_z, np.ascontiguousarray(tau, dtype=float), effectiveness, self.M_inv, self.T_max,
+                       self.saturation == "clip", thrust, outside, moments)
         if self.saturation != "clip" and np.any(outside):
             rows = np.flatnonzero(outside)
-            base = np.column_stack([u_z[rows], tau[rows, 0], tau[rows, 1], np.zeros(rows.size)]) @ self._MinvT
-            yaw = tau[rows, 2:3] * self._MinvT[3][None, :]
-            moments = base - u_z[rows, None] * self._collective4[None, :] + alpha[rows, None] * yaw
             upper = self.T_max * effectiveness[rows]
-            thrust[rows] = fit_collective(moments, self._collective4, upper, u_z[rows]) / effectiveness[rows]
+            thrust[rows] = fit_collective(moments[rows], self._collective4, upper, u_z[rows]) / effectiveness[rows]
         return RotorThrusts(thrust, outside)
 
     def _three_rotor(self, rotor: int, u_z: np.ndarray, tau: np.ndarray, e: np.ndarray) -> RotorThrusts:
@@ -114,12 +112,13 @@ class InverseMixer:
 
 
 @kernel
-def _inverse_mixer(u_z, tau, e, M_inv, T_max, clip, thrust, outside, alpha):  # pragma: no cover - compiled
+def _inverse_mixer(u_z, tau, e, M_inv, T_max, clip, thrust, outside, moments):  # pragma: no cover - compiled
     """T = M^-1 (u_z, tau) per vehicle into ``thrust`` (N, 4), inside 0 <= e_i T_i <= e_i T_max (module
-    docstring): where it leaves the box, ``alpha`` (N,) is the largest yaw scale in [0, 1] that keeps the
-    delivered thrusts D = base + alpha yaw inside and ``outside`` (N,) is set; with ``clip`` what is still
-    outside is clipped, else ``thrust`` holds base + alpha yaw unclipped (the caller refits the collective).
-    Commands are D / e."""
+    docstring): where it leaves the box, ``outside`` (N,) is set, the yaw moment is scaled by the largest alpha in
+    [0, 1] that keeps the delivered thrusts D = base + alpha yaw inside, and ``moments`` (N, 4) receives D less
+    its collective part u_z (M^-1)_col (for the caller's collective refit); with ``clip`` what is still outside
+    is clipped, else ``thrust`` holds D unclipped. Commands are D / e. Every row on its own (a batch's rows
+    never touch each other, to the bit)."""
     for v in range(u_z.shape[0]):
         out = False
         base = np.empty(4)
@@ -139,9 +138,9 @@ def _inverse_mixer(u_z, tau, e, M_inv, T_max, clip, thrust, outside, alpha):  # 
                     scale = min(scale, (0.0 - base[i]) / yaw[i])
             scale = max(scale, 0.0)
         outside[v] = out
-        alpha[v] = scale
         for i in range(4):
             delivered = base[i] + scale * yaw[i]
+            moments[v, i] = base[i] - u_z[v] * M_inv[i, 0] + scale * yaw[i]
             if out and clip:
                 delivered = min(max(delivered, 0.0), T_max * e[v, i])
             thrust[v, i] = delivered / e[v, i]

@@ -478,6 +478,8 @@ class PlantServer:
         """
         self.wait_for_peer()
         self._flight_started = (time.monotonic(), time.process_time())
+        if self.verbose:
+            print(f"[sitl] companion {_fmt(self.gate.companion)}: the flight's clock starts", flush=True)
         n_steps = int(round(self.cfg.duration / self.cfg.step))
         ahead = 0 if self.strict_lockstep else min(self.plant.mocap.delay_steps, LOCKSTEP_AHEAD)
         sent: dict[int, mavlink2.MAVLink_message | None] = {}

@@ -41,6 +41,7 @@ def one(rotor: int, scenario: str, settle: float, hold: float, land_wait: float,
     fly = Child(["fly", "--scenario", scenario, "--realtime", "--duration", str(duration), "--plant",
                  f"127.0.0.1:{port}", "--gcs-port", str(gcs)], echo=False)
     try:
+        plant.wait_for(re.compile(r"the flight's clock starts"), 120)  # at the companion's first command
         time.sleep(settle)
         inject = run_qfc(["inject", "off", "--rotor", str(rotor), "--plant", f"127.0.0.1:{port}"], timeout=30)
         injected = re.search(r"t=\s*([\d.]+)\] rotor \d FAILED", plant.output)

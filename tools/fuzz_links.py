@@ -565,8 +565,7 @@ class Attacker:
         n = max(len(c) for c in self.cases.values())
         burst_dt = 0.005
         per_burst = max(1, int(round(self.rate * burst_dt)))
-        i = 0
-        next_t = time.monotonic()
+        i = bursts = 0
         while i < n and not self._stop.is_set():
             for _ in range(per_burst):
                 if i >= n:
@@ -575,10 +574,12 @@ class Attacker:
                     if i < len(self.cases[target]):
                         self._send_one(target, self.cases[target][i])
                 i += 1
-            next_t += burst_dt
-            delay = next_t - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+            # Paced on the flight's clock, not the wall's: a lockstep flight under attack on a slow machine ran at
+            # 0.2x real time, and a wall-paced attack was over within 0.5 s of flight.
+            bursts += 1
+            due = first_sim + bursts * burst_dt * 1e6
+            while self.sim_now() < due and not self._stop.is_set():
+                time.sleep(0.001)
         self.ended_at = time.monotonic()
         self.sim_window = (first_sim * 1e-6, self.sim_now() * 1e-6)
         self.done.set()
@@ -640,19 +641,26 @@ def fly(opts: FlightOptions, key: Path | None, family: str | None, count: int, t
         watcher.start()
         if family is not None and Sniffer.available():
             sniffer = Sniffer((plant_port, pose_port))
-        t_fly = time.monotonic()
         fly_child = Child(["fly", *common, "--plant", f"{LOOPBACK}:{plant_port}", "--port", str(pose_port),
                            "--gcs-port", str(gcs_port)], "[fly] " if opts.echo else "", opts.echo)
 
+        clock_started: list[float] = []  # when the plant said its flight's clock starts (the companion's first command)
+
         def sim_now() -> int:
+            """About the plant's sim time: the newest sniffed pose's stamp, else the wall time since the plant's
+            clock started (0 before: a companion's start-up, seconds on a slow machine, is not flight time)."""
             if sniffer is not None and sniffer.last_pose is not None:
                 stamp, seen = sniffer.last_pose
                 return int(stamp + (time.monotonic() - seen) * 1e6) // STEP_USEC * STEP_USEC
-            return int(max(0.0, time.monotonic() - t_fly - 0.5) * 1e6) // STEP_USEC * STEP_USEC
+            if not clock_started and any("the flight's clock starts" in line for line in plant.lines):
+                clock_started.append(time.monotonic())
+            if not clock_started:
+                return 0
+            return int(max(0.0, time.monotonic() - clock_started[0]) * 1e6) // STEP_USEC * STEP_USEC
 
         if family is not None:
             window = max(0.5, opts.duration - opts.attack_start - opts.attack_end_margin)
-            rate = count / (0.75 * window)  # lockstep may run faster than the wall clock: leave slack
+            rate = count / (0.75 * window)  # datagrams per second of sim time (the attacker paces on it)
             if family == "flood":
                 rate = max(rate, FLOOD_FACTOR * NOMINAL_RATE)
             attacker = Attacker(ports, cases, rate, opts.spoof_source and RawSender.available(), sim_now, sniffer,

@@ -201,7 +201,7 @@ class Flight:
     rc: dict[str, int | None] = field(default_factory=dict)
     episodes: list[Episode] = field(default_factory=list)
     sampler: Sampler | None = None
-    t0: float = 0.0  # monotonic time the plant's clock started (its "listening" line)
+    t0: float = 0.0  # monotonic time the plant's clock started (its "the flight's clock starts" line)
     plant_port: int = 0
     interrupted: bool = False
     error: str = ""
@@ -302,6 +302,10 @@ def fly(opts: argparse.Namespace, out: Path) -> Flight:
                            "--zenoh-listen", fly_ep, "--zenoh-connect", rec_ep], "[fly]   ", opts.echo)
         flight.children["companion"] = companion
         flight.sampler.add("companion", companion.proc.pid)
+        # A real-time plant starts its clock at the companion's first command (after the companion's start-up).
+        plant.wait_for(re.compile(r"the flight's clock starts"), 120)
+        flight.t0 = time.monotonic()
+        flight.sampler.t0 = flight.t0
         flight.episodes = plan_faults(duration, opts.fault_every * 60.0, opts.hold)
         run_faults(flight, opts.loe, opts.echo)
         for name in ("companion", "plant"):

@@ -19,8 +19,15 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 import numba
+import numpy as np
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+
+def contiguous(x: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """``x`` (a number or an array) broadcast to ``shape`` as a C-contiguous float array: what a kernel takes
+    (one compiled specialization per layout, so inputs are given one layout)."""
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=float), shape))
 
 
 def kernel(function: F) -> F:

@@ -300,7 +300,7 @@ def warm_up(stack: FlightStack, ticks: int = 3) -> None:
     slow machine) happen before the first pose and not in its tick."""
     from qfc.wire import frames
 
-    frames.quaternion_ned_to_euler(frames.euler_to_quaternion_ned(np.zeros((1, 3))))  # the pose's decoding
+    frames.warm_up()  # the pose's decoding
     spare = FlightStack(stack.config, stack.source, stack.p, 1, stack.dt_nominal, quiet=True)
     for k in range(ticks):
         spare.step(Measurement(k * stack.dt_nominal, np.zeros((1, 3)), np.zeros((1, 3))))

@@ -477,9 +477,7 @@ class PlantServer:
         link does not deliver is not sent and not waited for (``sent[k]`` None): step k holds the last command.
         """
         self.wait_for_peer()
-        self._flight_started = (time.monotonic(), time.process_time())
-        if self.verbose:
-            print(f"[sitl] companion {_fmt(self.gate.companion)}: the flight's clock starts", flush=True)
+        self._start_flight()
         n_steps = int(round(self.cfg.duration / self.cfg.step))
         ahead = 0 if self.strict_lockstep else min(self.plant.mocap.delay_steps, LOCKSTEP_AHEAD)
         sent: dict[int, mavlink2.MAVLink_message | None] = {}
@@ -524,9 +522,7 @@ class PlantServer:
         n_steps = int(round(self.cfg.duration / self.cfg.step))
         self.wait_for_peer()
         self.last_command_wall = time.monotonic()
-        self._flight_started = (time.monotonic(), time.process_time())
-        if self.verbose:
-            print(f"[sitl] companion {_fmt(self.gate.companion)}: the flight's clock starts", flush=True)
+        self._start_flight()
         start = time.monotonic()
         while self.plant.k < n_steps and not self._stop:
             self.handle(self.endpoint.poll(0.0))
@@ -553,6 +549,12 @@ class PlantServer:
                     break
                 self.handle(self.endpoint.poll(remaining))
 
+    def _start_flight(self) -> None:
+        """The companion is bound: the flight's clock starts now (said once, for the tools that time a flight)."""
+        self._flight_started = (time.monotonic(), time.process_time())
+        if self.verbose:
+            print(f"[sitl] companion {_fmt(self.gate.companion)}: the flight's clock starts", flush=True)
+
     def _flight_time(self) -> str:
         """`` flight_wall_s=W flight_cpu_s=C``: wall and CPU seconds from the companion's first command to the end
         (start-up and the wait for a companion left out), or nothing if the flight never started."""
@@ -569,7 +571,7 @@ class PlantServer:
         rc = 0
         # The frame conversions are compiled kernels (qfc.jit): load them before the clock can start, not in the
         # first step (numba's start-up is 0.8-1.5 s on a slow machine; a real-time plant fell that far behind).
-        frames.quaternion_ned_to_euler(frames.euler_to_quaternion_ned(np.zeros((1, 3))))
+        frames.warm_up()
         try:
             if self.verbose:
                 mode = "lockstep" if self.lockstep else "real time"

@@ -42,7 +42,7 @@ from __future__ import annotations
 import numpy as np
 
 from qfc.config import Section
-from qfc.jit import kernel
+from qfc.jit import contiguous, kernel
 from qfc.messages import AttitudeReference, Measurement, Reference, StateEstimate
 from qfc.model import QBall2Params
 from qfc.observers.hosm import DISCRETIZATIONS, SecondOrderDifferentiator, levant_gains
@@ -60,7 +60,7 @@ def thrust_and_reference_angles(nu: np.ndarray, yaw: np.ndarray, params: QBall2P
     nu = np.ascontiguousarray(nu, dtype=float)
     n = nu.shape[0]
     thrust, tilt = np.empty(n), np.empty((n, 2))
-    _thrust_and_tilt(nu, np.ascontiguousarray(np.broadcast_to(np.asarray(yaw, dtype=float), (n,))), params.mass,
+    _thrust_and_tilt(nu, contiguous(yaw, (n,)), params.mass,
                      params.g, max_tilt, thrust, tilt)
     return thrust, tilt
 

@@ -21,7 +21,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from qfc.jit import kernel
+from qfc.jit import contiguous, kernel
 from qfc.model import QBall2Params, mixer_matrix
 
 Z, PHI, THETA, PSI = 0, 1, 2, 3
@@ -86,13 +86,9 @@ def rho_lambda(mu: np.ndarray, sig: np.ndarray, D: np.ndarray, cc: np.ndarray,
     mu = np.ascontiguousarray(mu, dtype=float)
     n = mu.shape[0]
     rho, lam = np.empty((n, 4)), np.empty((n, 2))
-    _rho_lambda(mu, np.ascontiguousarray(sig, dtype=float), np.asarray(D, dtype=float), _per_vehicle(cc, n),
+    _rho_lambda(mu, np.ascontiguousarray(sig, dtype=float), np.asarray(D, dtype=float), contiguous(cc, (n,)),
                 p.mass, p.Jx, p.Jy, p.Jz, p.L, p.K_tau, rho, lam)
     return rho, lam
-
-
-def _per_vehicle(x, n: int) -> np.ndarray:
-    return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=float), (n,)))
 
 
 @kernel
@@ -130,7 +126,7 @@ def algorithm_pair(mu_n: np.ndarray, D_n: float, rho_neg: np.ndarray, rho_pos: n
     mu_n = np.ascontiguousarray(mu_n, dtype=float)
     n = mu_n.shape[0]
     a_neg, a_pos = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
-    _algorithm_pairs(mu_n, float(D_n), _per_vehicle(rho_neg, n), _per_vehicle(rho_pos, n), _per_vehicle(lam, n),
+    _algorithm_pairs(mu_n, float(D_n), contiguous(rho_neg, (n,)), contiguous(rho_pos, (n,)), contiguous(lam, (n,)),
                      bool(confirm), a_neg, a_pos)
     return a_neg, a_pos
 

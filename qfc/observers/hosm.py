@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from qfc.jit import kernel
+from qfc.jit import contiguous, kernel
 from qfc.observers.reacquire import SlopeWindow
 
 LEVANT_RECURSIVE = (3.0, 1.5, 1.1)  # lambda2, lambda1, lambda0 (thesis Ch. 3.8)
@@ -128,7 +128,7 @@ class SecondOrderDifferentiator:
     def _step_euler(self, y: np.ndarray, u: np.ndarray | float, dt: float) -> None:
         """Explicit Euler (:func:`_euler`); new arrays each step, so estimates handed out before stay as they were."""
         y = np.ascontiguousarray(y, dtype=float)
-        u = np.ascontiguousarray(np.broadcast_to(np.asarray(u, dtype=float), y.shape))
+        u = contiguous(u, y.shape)
         z1, z2, z3 = np.empty_like(y), np.empty_like(y), np.empty_like(y)
         _euler(y, u, dt, self.z1, self.z2, self.z3, self.k1, self.k2, self.k3, z1, z2, z3)
         self.z1, self.z2, self.z3 = z1, z2, z3

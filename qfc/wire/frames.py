@@ -54,6 +54,11 @@ def quaternion_ned_to_euler(q_wxyz: np.ndarray) -> np.ndarray:
     return eta1
 
 
+def warm_up() -> None:
+    """Load the compiled conversions (numba's start-up and the cached kernels) before a clock runs."""
+    quaternion_ned_to_euler(euler_to_quaternion_ned(np.zeros((1, 3))))
+
+
 @kernel
 def _euler_to_quaternion(eta1, q):  # pragma: no cover - compiled
     """Z-Y-X angles of NED/FRD (phi, -theta, -psi) -> (w, x, y, z)."""

@@ -18,6 +18,7 @@ class RotorModel:
     def __init__(self, n_vehicles: int, bandwidth: float):
         self.bandwidth = bandwidth
         self.thrust = np.zeros((n_vehicles, 4))
+        self._gain: tuple[float, float] = (np.nan, 0.0)  # (dt, 1 - exp(-omega_r dt)) of the last step
 
     @classmethod
     def from_config(cls, s: Section, n: int) -> RotorModel:
@@ -29,5 +30,7 @@ class RotorModel:
         if self.bandwidth <= 0:
             self.thrust = command.copy()
         else:
-            self.thrust = self.thrust + (1.0 - np.exp(-self.bandwidth * dt)) * (command - self.thrust)
+            if self._gain[0] != dt:
+                self._gain = (dt, float(1.0 - np.exp(-self.bandwidth * dt)))
+            self.thrust = self.thrust + self._gain[1] * (command - self.thrust)
         return self.thrust

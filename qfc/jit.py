@@ -27,6 +27,8 @@ F = TypeVar("F", bound=Callable[..., Any])
 def contiguous(x: Any, shape: tuple[int, ...]) -> np.ndarray:
     """``x`` (a number or an array) broadcast to ``shape`` as a C-contiguous float array: what a kernel takes
     (one compiled specialization per layout, so inputs are given one layout)."""
+    if type(x) is np.ndarray and x.shape == shape and x.dtype == np.float64 and x.flags.c_contiguous:
+        return x  # already what a kernel takes (the common case in the loop: no copy, no numpy call)
     return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=float), shape))
 
 

@@ -49,10 +49,11 @@ class Trajectory:
     def evaluate(self, t: float) -> Reference:
         p, v, a, yaw, yaw_rate, yaw_acc = self.point(t)
         n = self.n
-        return Reference(
-            np.tile(p, (n, 1)), np.tile(v, (n, 1)), np.tile(a, (n, 1)),
-            np.full(n, yaw), np.full(n, yaw_rate), np.full(n, yaw_acc),
-        )
+        position, velocity, acceleration = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+        position[:], velocity[:], acceleration[:] = p, v, a  # every vehicle flies the same reference
+        angles = np.empty((3, n))
+        angles[0], angles[1], angles[2] = yaw, yaw_rate, yaw_acc
+        return Reference(position, velocity, acceleration, angles[0], angles[1], angles[2])
 
 
 @register("trajectory", "helix")

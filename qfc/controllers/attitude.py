@@ -20,10 +20,12 @@ from __future__ import annotations
 import numpy as np
 
 from qfc.config import Section
+from qfc.jit import kernel
 from qfc.messages import AttitudeReference, Measurement, StateEstimate
-from qfc.model import QBall2Params, w_eta
-from qfc.observers.hosm import spow
+from qfc.model import QBall2Params
 from qfc.registry import register
+
+PID, CTC, STA, STSMC, NTSMC = range(5)  # the laws' codes in the kernels
 
 # Gain rules: coefficient and power of zeta for each gain, per set.
 CTC_TABLE_2 = {
@@ -47,9 +49,11 @@ def gains_from_rule(rule, zeta: np.ndarray) -> np.ndarray:
 
 
 class AttitudeLaw:
-    """tau_bar for the three axes from (e, eps); state shape (N, 3)."""
+    """tau_bar for the three axes from (e, eps); state shape (N, 3). Each law is one case of the compiled
+    :func:`_law` (its ``code``), which :class:`AttitudeController`'s kernel calls too."""
 
     n_gains = 0
+    code = -1
 
     def __init__(self, gains: np.ndarray, n_vehicles: int):
         gains = np.asarray(gains, dtype=float)
@@ -58,73 +62,87 @@ class AttitudeLaw:
         if gains.shape != (self.n_gains, 3) or np.any(gains <= 0) or not np.all(np.isfinite(gains)):
             raise ValueError(f"{type(self).__name__} needs {self.n_gains} positive gains per axis, got {gains}")
         self.k = gains
+        self._k4 = np.zeros((4, 3))  # the gains as the kernels take them (unused rows zero)
+        self._k4[:self.n_gains] = gains
         self.v = np.zeros((n_vehicles, 3))
 
     def step(self, e: np.ndarray, eps: np.ndarray, dt: float) -> np.ndarray:
-        raise NotImplementedError
+        tau_bar = np.empty_like(self.v)
+        _law_step(self.code, self._k4, self.v, np.ascontiguousarray(e, dtype=float),
+                  np.ascontiguousarray(eps, dtype=float), dt, tau_bar)
+        return tau_bar
 
 
 class PIDLaw(AttitudeLaw):
     """(14), Hurwitz (15) with the minus-sign convention."""
 
     n_gains = 3
-
-    def step(self, e, eps, dt):
-        k1, k2, k3 = self.k
-        self.v = self.v + dt * e
-        return -(k1 * self.v + k2 * e + k3 * eps)
+    code = PID
 
 
 class CTCLaw(AttitudeLaw):
     """Continuous twisting (17)."""
 
     n_gains = 4
-
-    def step(self, e, eps, dt):
-        k1, k2, k3, k4 = self.k
-        tau_bar = self.v - k1 * spow(e, 1 / 3) - k2 * spow(eps, 1 / 2)
-        self.v = self.v + dt * (-k3 * np.sign(e) - k4 * np.sign(eps))
-        return tau_bar
+    code = CTC
 
 
-class SlidingSurfaceLaw(AttitudeLaw):
-    """Shared form of (16), (18), (19): tau_bar = v - k2 [s]^a, v' = -k3 [s]^0, s from (e, eps)."""
-
-    n_gains = 3
-    output_power = 0.5
-
-    def surface(self, e, eps):
-        raise NotImplementedError
-
-    def step(self, e, eps, dt):
-        k2, k3 = self.k[1], self.k[2]
-        s = self.surface(e, eps)
-        tau_bar = self.v - k2 * spow(s, self.output_power)
-        self.v = self.v + dt * (-k3 * np.sign(s))
-        return tau_bar
-
-
-class STALaw(SlidingSurfaceLaw):
+class STALaw(AttitudeLaw):
     """Super-twisting on s = eps + k1 e (16)."""
 
-    def surface(self, e, eps):
-        return eps + self.k[0] * e
+    n_gains = 3
+    code = STA
 
 
-class STSMCLaw(SlidingSurfaceLaw):
+class STSMCLaw(AttitudeLaw):
     """Singular terminal sliding mode, s = eps + k1 [e]^(2/3) (18)."""
 
-    def surface(self, e, eps):
-        return eps + self.k[0] * spow(e, 2 / 3)
+    n_gains = 3
+    code = STSMC
 
 
-class NTSMCLaw(SlidingSurfaceLaw):
+class NTSMCLaw(AttitudeLaw):
     """Nonsingular terminal sliding mode, s = e + k1 [eps]^(3/2), tau_bar = v - k2 [s]^(1/3) (19)."""
 
-    output_power = 1 / 3
+    n_gains = 3
+    code = NTSMC
 
-    def surface(self, e, eps):
-        return e + self.k[0] * spow(eps, 3 / 2)
+
+@kernel
+def _spow(x, power):  # pragma: no cover - compiled
+    """[x]^power = |x|^power sign(x) (qfc.observers.hosm.spow; power 1/2 through sqrt, as numpy takes it)."""
+    magnitude = np.sqrt(abs(x)) if power == 0.5 else abs(x) ** power
+    return np.sign(x) * magnitude
+
+
+@kernel
+def _law(code, k1, k2, k3, k4, v, e, eps, dt):  # pragma: no cover - compiled
+    """(tau_bar, v after the step) of law ``code`` on one axis (module docstring): (14) integrates v = int(e)
+    first; (16)-(19) give tau_bar = v - k2 [s]^a on their surface s and step v' = -k3 [s]^0; (17) has its own
+    form."""
+    if code == PID:
+        v_next = v + dt * e
+        return -(k1 * v_next + k2 * e + k3 * eps), v_next
+    if code == CTC:
+        tau_bar = v - k1 * _spow(e, 1.0 / 3.0) - k2 * _spow(eps, 0.5)
+        return tau_bar, v + dt * (-k3 * np.sign(e) - k4 * np.sign(eps))
+    power = 0.5
+    if code == STA:
+        surface = eps + k1 * e
+    elif code == STSMC:
+        surface = eps + k1 * _spow(e, 2.0 / 3.0)
+    else:  # NTSMC
+        surface = e + k1 * _spow(eps, 1.5)
+        power = 1.0 / 3.0
+    return v - k2 * _spow(surface, power), v + dt * (-k3 * np.sign(surface))
+
+
+@kernel
+def _law_step(code, k, v, e, eps, dt, tau_bar):  # pragma: no cover - compiled
+    """:func:`_law` over (N, 3); the state ``v`` in place."""
+    for i in range(e.shape[0]):
+        for a in range(3):
+            tau_bar[i, a], v[i, a] = _law(code, k[0, a], k[1, a], k[2, a], k[3, a], v[i, a], e[i, a], eps[i, a], dt)
 
 
 def law_gains(law: str, s: Section) -> np.ndarray:
@@ -180,13 +198,28 @@ class AttitudeController:
             return cls(params, LAWS[name](law_gains(name, s), n))
 
     def step(self, ref: AttitudeReference, est: StateEstimate, meas: Measurement, dt: float) -> np.ndarray:
-        p = self.p
-        e = attitude_error(meas.eta1, ref.angles)
-        eps = est.eta2 - ref.rates
-        tau_bar = self.law.step(e, eps, dt)
-        return p.inertia * (
-            tau_bar - p.Xi * w_eta(est.eta2) + p.Lambda_eta * est.eta2 + ref.accelerations - est.eta3
-        )
+        p, law = self.p, self.law
+        torque = np.empty((len(meas.eta1), 3))
+        _attitude_step(law.code, law._k4, law.v, np.ascontiguousarray(meas.eta1, dtype=float), ref.angles, ref.rates,
+                       ref.accelerations, est.eta2, est.eta3, p.inertia, p.Xi, p.Lambda_eta, dt, torque)
+        return torque
+
+
+@kernel
+def _attitude_step(code, k, v, eta1, angles, rates, accelerations, eta2, eta3, inertia, Xi, Lambda_eta, dt,
+                   torque):  # pragma: no cover - compiled
+    """(11b) for one tick: e = eta1 - eta_d (the yaw error wrapped as :func:`attitude_error`), eps = eta2_hat -
+    eta_d', tau_bar of the law ``code`` (:func:`_law`, its state ``v`` in place), and tau (N, 3)."""
+    for i in range(eta1.shape[0]):
+        gyro = (eta2[i, 1] * eta2[i, 2], eta2[i, 0] * eta2[i, 2], eta2[i, 0] * eta2[i, 1])  # w_eta of (1b)
+        for a in range(3):
+            e = eta1[i, a] - angles[i, a]
+            if a == 2:
+                e = (e + np.pi) % (2.0 * np.pi) - np.pi
+            eps = eta2[i, a] - rates[i, a]
+            tau_bar, v[i, a] = _law(code, k[0, a], k[1, a], k[2, a], k[3, a], v[i, a], e, eps, dt)
+            torque[i, a] = inertia[a] * (tau_bar - Xi[a] * gyro[a] + Lambda_eta[a] * eta2[i, a] + accelerations[i, a]
+                                         - eta3[i, a])
 
 
 for _name in LAWS:

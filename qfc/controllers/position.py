@@ -92,8 +92,12 @@ class ReferenceAngleDerivatives:
         self.rate = np.zeros((n_vehicles, 2))
         self.initialized = False
         self.diff = SecondOrderDifferentiator(n_vehicles, 2, levant_gains(lipschitz), discretization)
-        self._nominal: list[tuple[float, np.ndarray]] = []  # (dt to the previous sample, phi_d) for 3 ticks
-        self._nu_d: list[tuple[float, np.ndarray]] = []  # (dt to the previous sample, nu_d) for 3 ticks
+        # The last three ticks (oldest first; ``samples`` of them filled): (phi_d, theta_d) of the reference alone,
+        # nu_d, and the dt from the tick before to each.
+        self.nominal_angles = np.zeros((HISTORY, n_vehicles, 2))
+        self.nominal_control = np.zeros((HISTORY, n_vehicles, 3))
+        self.history_dt = np.zeros(HISTORY)
+        self.samples = np.zeros(1, dtype=np.int64)
         self._dt: float | None = None
         self._Phi = np.eye(2)
         self._Gam = np.zeros(2)
@@ -113,7 +117,12 @@ class ReferenceAngleDerivatives:
              nominal: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``target``: phi*, theta* (N, 2); ``nominal``: the same from the reference alone (mode "nominal")."""
         if self.mode == "nominal":
-            return (target, *self._nominal_derivatives(target if nominal is None else nominal, dt))
+            rate, acc = np.empty_like(target), np.empty_like(target)
+            nominal = target if nominal is None else nominal
+            remember_and_differentiate(np.ascontiguousarray(nominal, dtype=float), np.zeros((len(target), 3)), dt,
+                                       self.nominal_angles, self.nominal_control, self.history_dt, self.samples,
+                                       rate, acc)
+            return target, rate, acc
         if self.mode == "none":
             return target, np.zeros_like(target), np.zeros_like(target)
         if self.mode == "differentiator":
@@ -132,25 +141,25 @@ class ReferenceAngleDerivatives:
         acc = self.w * self.w * (target - self.angle) - 2.0 * self.zeta * self.w * self.rate
         return self.angle.copy(), self.rate.copy(), acc
 
-    def _nominal_derivatives(self, nominal: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """Backward differences on a non-uniform grid of the last three nominal angles."""
-        self._nominal = [*self._nominal[-2:], (dt, np.array(nominal, dtype=float))]
-        return backward_derivatives(self._nominal)
-
-    def remember_nominal_control(self, nu_d: np.ndarray, dt: float) -> None:
-        """Keep nu_d (N, 3) of the last three ticks for :meth:`rotating_derivatives`."""
-        self._nu_d = [*self._nu_d[-2:], (dt, np.array(nu_d, dtype=float))]
+    def nominal_reference(self, nu: np.ndarray, ref: Reference, params: QBall2Params, max_tilt: float, dt: float,
+                          thrust: np.ndarray, angles: np.ndarray, rates: np.ndarray, accs: np.ndarray) -> None:
+        """Mode "nominal" for the whole tick in one compiled call (:func:`_nominal_reference`): (10) on ``nu``,
+        the nominal angles of the reference alone, their backward derivatives, into the (N,), (N, 3) outputs."""
+        _nominal_reference(np.ascontiguousarray(nu, dtype=float), ref.velocity, ref.acceleration, ref.yaw,
+                           ref.yaw_rate, ref.yaw_acceleration, params.Lambda_xi, params.mass, params.g, max_tilt, dt,
+                           self.nominal_angles, self.nominal_control, self.history_dt, self.samples, thrust, angles,
+                           rates, accs)
 
     def rotating_derivatives(self, rows: np.ndarray, nu_fb: np.ndarray, yaw: np.ndarray, yaw_rate: np.ndarray,
                              params: QBall2Params, max_tilt: float) -> tuple[np.ndarray, np.ndarray]:
         """phi*', phi*'' (K, 2) of (67) for the vehicles ``rows`` whose yaw is free (module docstring)."""
         samples, back = [], 0.0
-        for h, nu_d in reversed(self._nu_d):
+        for k in range(HISTORY - 1, HISTORY - 1 - int(self.samples[0]), -1):  # newest first
+            h, nu_d = float(self.history_dt[k]), self.nominal_control[k]
             nu = nu_d[rows] + nu_fb
             samples.append((h, thrust_and_reference_angles(nu, yaw - yaw_rate * back, params, max_tilt)[1]))
             back += h
         return backward_derivatives(samples[::-1])
-
 
     @classmethod
     def from_config(cls, s: Section, n: int, default: str = "nominal") -> ReferenceAngleDerivatives:
@@ -163,22 +172,79 @@ class ReferenceAngleDerivatives:
         )
 
 
+HISTORY = 3  # samples the backward differences use
+
+
 def backward_derivatives(samples: list[tuple[float, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
     """First and second derivatives at the newest of up to three samples [(dt to the previous sample, y), ...]
-    (oldest first) on a non-uniform grid; second-order accurate with three."""
-    zero = np.zeros_like(samples[-1][1])
-    if len(samples) < 2:
-        return zero, zero
-    h1, y1 = samples[-2]
-    h0, y0 = samples[-1]
-    rate = (y0 - y1) / h0
-    if len(samples) < 3:
-        return rate, zero
-    y2 = samples[-3][1]
-    prev_rate = (y1 - y2) / h1
-    acc = 2.0 * (rate - prev_rate) / (h0 + h1)
-    rate = rate + 0.5 * h0 * acc  # second-order accurate at the newest sample
-    return rate, acc
+    (oldest first) on a non-uniform grid; second-order accurate with three (:func:`_backward`)."""
+    y = np.zeros((HISTORY, *np.shape(samples[-1][1])))
+    h = np.zeros(HISTORY)
+    for k, (dt, value) in enumerate(samples[-HISTORY:]):
+        h[HISTORY - min(len(samples), HISTORY) + k], y[HISTORY - min(len(samples), HISTORY) + k] = dt, value
+    flat = y.reshape(HISTORY, 1, -1)
+    rate, acc = np.empty(flat.shape[1:]), np.empty(flat.shape[1:])
+    _backward(flat, h, min(len(samples), HISTORY), rate, acc)
+    return rate.reshape(y.shape[1:]), acc.reshape(y.shape[1:])
+
+
+@kernel
+def _backward(y, h, filled, rate, acc):  # pragma: no cover - compiled
+    """The derivatives at the newest sample y[2] (of y (3, N, m), the last ``filled`` of them filled, h[k] the dt
+    from sample k - 1 to k): rate = (y2 - y1)/h2 and acc = 0 with two samples; with three,
+    acc = 2 (rate - (y1 - y0)/h1) / (h2 + h1) and rate + h2 acc / 2 (second-order accurate); zeros with one."""
+    for v in range(y.shape[1]):
+        for c in range(y.shape[2]):
+            if filled < 2:
+                rate[v, c], acc[v, c] = 0.0, 0.0
+                continue
+            r = (y[2, v, c] - y[1, v, c]) / h[2]
+            if filled < 3:
+                rate[v, c], acc[v, c] = r, 0.0
+                continue
+            prev_rate = (y[1, v, c] - y[0, v, c]) / h[1]
+            a = 2.0 * (r - prev_rate) / (h[2] + h[1])
+            rate[v, c], acc[v, c] = r + 0.5 * h[2] * a, a
+
+
+@kernel
+def remember_and_differentiate(nominal, nu_d, dt, angles, control, history_dt, samples, rate,
+                               acc):  # pragma: no cover - compiled
+    """Push this tick's nominal angles (N, 2), nu_d (N, 3) and dt into the three-sample history (oldest first),
+    and the backward derivatives of the nominal angles at it into ``rate``, ``acc`` (N, 2)."""
+    for k in range(HISTORY - 1):
+        history_dt[k] = history_dt[k + 1]
+        angles[k] = angles[k + 1]
+        control[k] = control[k + 1]
+    history_dt[HISTORY - 1] = dt
+    angles[HISTORY - 1] = nominal
+    control[HISTORY - 1] = nu_d
+    samples[0] = min(samples[0] + 1, HISTORY)
+    _backward(angles, history_dt, samples[0], rate, acc)
+
+
+@kernel
+def _nominal_reference(nu, ref_velocity, ref_acceleration, yaw, yaw_rate, yaw_acceleration, Lambda_xi, mass, g,
+                       max_tilt, dt, angles_history, control_history, history_dt, samples, thrust, angles, rates,
+                       accs):  # pragma: no cover - compiled
+    """Reference derivatives "nominal" (module docstring) for one tick: u_z and (phi*, theta*) of (10) from nu,
+    the nominal angles from nu_d = xi_d'' + Lambda_xi xi_d', and their backward derivatives; psi_d and its
+    derivatives from the reference."""
+    n = nu.shape[0]
+    tilt = np.empty((n, 2))
+    _thrust_and_tilt(nu, yaw, mass, g, max_tilt, thrust, tilt)
+    nu_d = np.empty((n, 3))
+    for v in range(n):
+        for a in range(3):
+            nu_d[v, a] = ref_acceleration[v, a] + Lambda_xi[a] * ref_velocity[v, a]
+    nominal, unused = np.empty((n, 2)), np.empty(n)
+    _thrust_and_tilt(nu_d, yaw, mass, g, max_tilt, unused, nominal)
+    rate, acc = np.empty((n, 2)), np.empty((n, 2))
+    remember_and_differentiate(nominal, nu_d, dt, angles_history, control_history, history_dt, samples, rate, acc)
+    for v in range(n):
+        for a in range(2):
+            angles[v, a], rates[v, a], accs[v, a] = tilt[v, a], rate[v, a], acc[v, a]
+        angles[v, 2], rates[v, 2], accs[v, 2] = yaw[v], yaw_rate[v], yaw_acceleration[v]
 
 
 def pid_is_hurwitz(ki: float, kp: float, kd: float) -> bool:
@@ -226,14 +292,25 @@ class PositionPID:
             )
 
     def step(self, ref: Reference, est: StateEstimate, meas: Measurement, dt: float) -> AttitudeReference:
-        p = self.p
-        e = meas.position - ref.position
-        eps = est.xi2 - ref.velocity
-        lim = self.integral_limit
-        self.integral = np.minimum(np.maximum(self.integral + dt * e, -lim), lim)
-        nu_bar = -(self.ki * self.integral + self.kp * e + self.kd * eps)
-        nu = nu_bar + p.Lambda_xi * est.xi2 + ref.acceleration - est.xi3
+        nu = np.empty((len(meas.position), 3))
+        _pid_virtual_control(np.ascontiguousarray(meas.position, dtype=float), ref.position, est.xi2, ref.velocity,
+                             ref.acceleration, est.xi3, self.p.Lambda_xi, self.ki, self.kp, self.kd,
+                             self.integral_limit, dt, self.integral, nu)
         return attitude_reference(nu, ref, self.p, self.max_tilt, self.reference, dt, meas.eta1)
+
+
+@kernel
+def _pid_virtual_control(position, ref_position, velocity, ref_velocity, ref_acceleration, xi3, Lambda_xi, ki, kp,
+                         kd, limit, dt, integral, nu):  # pragma: no cover - compiled
+    """(12) with the integral clipped to +-``limit`` (updated in place) and (11a): nu (N, 3)."""
+    for v in range(position.shape[0]):
+        for a in range(3):
+            e = position[v, a] - ref_position[v, a]
+            eps = velocity[v, a] - ref_velocity[v, a]
+            i = min(max(integral[v, a] + dt * e, -limit), limit)
+            integral[v, a] = i
+            nu_bar = -(ki[a] * i + kp[a] * e + kd[a] * eps)
+            nu[v, a] = nu_bar + Lambda_xi[a] * velocity[v, a] + ref_acceleration[v, a] - xi3[v, a]
 
 
 def attitude_reference(nu: np.ndarray, ref: Reference, params: QBall2Params, max_tilt: float,
@@ -244,23 +321,21 @@ def attitude_reference(nu: np.ndarray, ref: Reference, params: QBall2Params, max
     with the measured roll and pitch instead of (67a): a spinning vehicle's attitude lags its rotating references,
     and (67a) then lifts it by the vertical part of the tilt it did not reach (measured: a runaway climb to 35 m
     in Case 1 after a failure at 20 s)."""
-    thrust, tilt = thrust_and_reference_angles(nu, ref.yaw, params, max_tilt)
-    if eta1 is not None and ref.yaw_free is not None and np.any(ref.yaw_free):
-        rows = np.flatnonzero(ref.yaw_free)
-        cc = np.maximum(np.cos(eta1[rows, 0]) * np.cos(eta1[rows, 1]), np.cos(max_tilt))
-        thrust[rows] = params.mass * np.maximum(nu[rows, 2] + params.g, 0.1 * params.g) / cc
-    nominal = None
+    n = len(nu)
+    thrust, angles, rates, accs = np.empty(n), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
     if derivatives.mode == "nominal":
-        nu_d = ref.acceleration + params.Lambda_xi * ref.velocity
-        nominal = thrust_and_reference_angles(nu_d, ref.yaw, params, max_tilt)[1]
-        derivatives.remember_nominal_control(nu_d, dt)
-    angle, rate, acc = derivatives.step(tilt, dt, nominal)
-    if nominal is not None and ref.yaw_free is not None and np.any(ref.yaw_free):
+        derivatives.nominal_reference(nu, ref, params, max_tilt, dt, thrust, angles, rates, accs)
+    else:
+        thrust[:], tilt = thrust_and_reference_angles(nu, ref.yaw, params, max_tilt)
+        angles[:, :2], rates[:, :2], accs[:, :2] = derivatives.step(tilt, dt)
+        angles[:, 2], rates[:, 2], accs[:, 2] = ref.yaw, ref.yaw_rate, ref.yaw_acceleration
+    if ref.yaw_free is not None and ref.yaw_free.any():
         rows = np.flatnonzero(ref.yaw_free)
-        rate[rows], acc[rows] = derivatives.rotating_derivatives(rows, nu[rows] - nu_d[rows], ref.yaw[rows],
-                                                                 ref.yaw_rate[rows], params, max_tilt)
-    n = len(thrust)
-    angles, rates, accs = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
-    angles[:, :2], rates[:, :2], accs[:, :2] = angle, rate, acc
-    angles[:, 2], rates[:, 2], accs[:, 2] = ref.yaw, ref.yaw_rate, ref.yaw_acceleration
+        if eta1 is not None:
+            cc = np.maximum(np.cos(eta1[rows, 0]) * np.cos(eta1[rows, 1]), np.cos(max_tilt))
+            thrust[rows] = params.mass * np.maximum(nu[rows, 2] + params.g, 0.1 * params.g) / cc
+        if derivatives.mode == "nominal":
+            nu_d = derivatives.nominal_control[HISTORY - 1]
+            rates[rows, :2], accs[rows, :2] = derivatives.rotating_derivatives(
+                rows, nu[rows] - nu_d[rows], ref.yaw[rows], ref.yaw_rate[rows], params, max_tilt)
     return AttitudeReference(thrust, angles, rates, accs)

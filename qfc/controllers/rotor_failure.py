@@ -30,8 +30,11 @@ Lemma 3's (71) bounds the roll and pitch rates for the yaw rate to stay bounded:
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
+from qfc.jit import kernel
 from qfc.messages import AttitudeReference, StateEstimate
 from qfc.model import QBall2Params
 
@@ -70,12 +73,33 @@ def rate_bounds(p: QBall2Params) -> np.ndarray:
 def constraint_margins(failed_rotor: np.ndarray, est: StateEstimate, att: AttitudeReference,
                        p: QBall2Params) -> np.ndarray:
     """Margins (N, 3): (69) for the failed rotor (rad/s^2; NaN where no rotor has failed), and (71) for the
-    roll and pitch rates (rad/s). A negative margin is a violated constraint."""
-    margins = np.full((len(failed_rotor), 3), np.nan)
-    if np.any(failed_rotor):
-        f = feedforward_terms(est, att, p)
-        for rotor, (axis, sign) in CONSTRAINED_AXIS.items():
-            rows = failed_rotor == rotor
-            margins[rows, 0] = sign * f[rows, axis]
-    margins[:, 1:] = rate_bounds(p)[None, :] - np.abs(est.eta2[:, :2])
+    roll and pitch rates (rad/s). A negative margin is a violated constraint (:func:`margins_into`)."""
+    margins = np.empty((len(failed_rotor), 3))
+    margins_into(np.ascontiguousarray(failed_rotor, dtype=np.int64), est.eta2, est.eta3, att.accelerations, p.Xi,
+                 p.Lambda_eta, _rate_bounds(p), margins)
     return margins
+
+
+@kernel
+def margins_into(failed_rotor, eta2, eta3, accelerations, Xi, Lambda_eta, bounds, margins):  # pragma: no cover
+    """:func:`constraint_margins` per vehicle: (69) = sign f_axis of :data:`CONSTRAINED_AXIS` with f of
+    :func:`feedforward_terms`, (71) = ``bounds`` - |(phi', theta')|."""
+    for v in range(failed_rotor.shape[0]):
+        rotor = failed_rotor[v]
+        margins[v, 0] = np.nan
+        if rotor == 1 or rotor == 2:  # pitch constrained
+            f = -Xi[1] * eta2[v, 0] * eta2[v, 2] + Lambda_eta[1] * eta2[v, 1] - eta3[v, 1] + accelerations[v, 1]
+            margins[v, 0] = -f if rotor == 1 else f
+        elif rotor == 3 or rotor == 4:  # roll constrained
+            f = -Xi[0] * eta2[v, 1] * eta2[v, 2] + Lambda_eta[0] * eta2[v, 0] - eta3[v, 0] + accelerations[v, 0]
+            margins[v, 0] = -f if rotor == 3 else f
+        for a in range(2):
+            margins[v, 1 + a] = bounds[a] - abs(eta2[v, a])
+
+
+@lru_cache(maxsize=8)
+def _rate_bounds(p: QBall2Params) -> np.ndarray:
+    """:func:`rate_bounds`, once per vehicle model (read-only)."""
+    bounds = rate_bounds(p)
+    bounds.flags.writeable = False
+    return bounds

@@ -193,6 +193,8 @@ class AbruptChangeEstimator:
 
     def step(self, meas: Measurement, thrust: np.ndarray, dt: float) -> FaultEstimate:
         """``thrust``: (N, 4) thrusts the rotors were expected to deliver over the last step (no fault)."""
+        if self.initialized and not self._reacquiring.active:
+            return self._step_compiled(meas, thrust, dt)
         delta, zeta = self._filter(meas, thrust, dt)
         change = delta - self.baseline
         usable = thrust > self.min_thrust
@@ -208,6 +210,25 @@ class AbruptChangeEstimator:
                           self._quiet, self.suspected, self.loe, calm)
         self._remember(delta, calm)
         return FaultEstimate(delta.copy(), change, self.loe.copy(), stat.copy(), self.suspected.copy())
+
+    def _step_compiled(self, meas: Measurement, thrust: np.ndarray, dt: float) -> FaultEstimate:
+        """:meth:`step` in one compiled call (:func:`_estimate`) where the filter runs on its own (initialized, no
+        re-acquisition window): the same steps, the same numbers."""
+        if self.first_t is None:
+            self.first_t = meas.t
+        periods = min(max(int(round(dt / self.dt)), 1), MAX_STEP_PERIODS)
+        self.K, self.weights = self._gains[periods - 1], self._weights[periods - 1]
+        p, n = self.p, self.n
+        delta, change = np.empty((n, 4)), np.empty((n, 4))
+        _estimate(np.ascontiguousarray(meas.position, dtype=float), np.ascontiguousarray(meas.eta1, dtype=float),
+                  np.ascontiguousarray(thrust, dtype=float), meas.t - self.first_t >= self.start_time, dt, self._M,
+                  p.mass, p.J_inv, p.Xi, self._damping, p.g, self.K, self.weights, self.pair_margin, PAIRS, MEMBERS,
+                  self.threshold, self.min_loe, self.persistence, self.release, self._delay, self._window,
+                  self.min_thrust, self.min_height, self.x, self._zeta, self._accel, self.baseline, self._best,
+                  self._stat, self._gammas, self._was_active, self._filled, self._sum, self._in_window, self.current,
+                  self._pending, self._count, self._quiet, self.suspected, self.loe, self._calm, self._history,
+                  self._head, delta, change)
+        return FaultEstimate(delta, change, self.loe.copy(), self._stat.copy(), self.suspected.copy())
 
     def _forget(self, rows: np.ndarray) -> None:
         """The vehicles ``rows`` (bool (N,)) start their baseline's history again."""
@@ -384,3 +405,41 @@ def _remember(delta, calm, history, head, filled, window_sum, in_window, baselin
         filled[v] = min(f + 1, size)
         for c in range(4):
             baseline[v, c] = window_sum[v, c] / in_window[v]
+
+
+@kernel
+def _estimate(position, eta1, thrust, started, dt, M, mass, J_inv, Xi, damping, g, K, weights, pair_margin, pairs,
+              members, threshold, min_loe, persistence, release, delay, window, min_thrust, min_height, x, zeta,
+              accel, baseline, best, stat, gammas, was_active, filled, window_sum, in_window, current, pending, count,
+              quiet, suspected, loe, calm, history, head, delta, change):  # pragma: no cover - compiled
+    """One step of the estimator (:meth:`AbruptChangeEstimator.step`) once its filter runs on its own: the model
+    acceleration (qfc.diagnosers.reduced_ftsmo.channel_model), the Kalman step (:func:`_predict_correct`), the
+    change of delta from its baseline, the hypotheses' fit (:func:`_fit_hypotheses`), the suspicion's state
+    machine (:func:`_track_hypotheses`) and the baseline's history (:func:`_remember`); this step's delta and
+    change into ``delta``, ``change`` (N, 4)."""
+    n = eta1.shape[0]
+    rate = np.empty((n, 4))
+    y = np.empty((n, 4))
+    for v in range(n):
+        y[v, 0] = position[v, 2]
+        for c in range(4):
+            rate[v, c] = x[v, c, 1]
+            if c > 0:
+                y[v, c] = eta1[v, c - 1]
+    channel_model(eta1, rate, thrust, M, mass, J_inv, Xi, damping, g, zeta, accel)
+    _predict_correct(x, y, accel, K, dt)
+    usable = np.empty((n, 4), dtype=np.bool_)
+    usable_thrust = np.empty((n, 4))
+    active = np.empty(n, dtype=np.bool_)
+    for v in range(n):
+        for c in range(4):
+            delta[v, c] = x[v, c, 2]
+            change[v, c] = delta[v, c] - baseline[v, c]
+            usable[v, c] = thrust[v, c] > min_thrust
+            usable_thrust[v, c] = thrust[v, c] if usable[v, c] else 0.0
+        active[v] = position[v, 2] >= min_height and started
+    _fit_hypotheses(zeta, M, usable_thrust, change, weights, pair_margin, pairs, best, stat, gammas)
+    _track_hypotheses(active, best, stat, gammas, usable, members, threshold, min_loe, persistence, release,
+                      delay + window, was_active, filled, window_sum, in_window, current, pending, count, quiet,
+                      suspected, loe, calm)
+    _remember(delta, calm, history, head, filled, window_sum, in_window, baseline, delay, window)

@@ -29,9 +29,17 @@ import numpy as np
 from qfc.config import ConfigError, Section
 from qfc.diagnosers import isolation as iso
 from qfc.diagnosers.bounds import Calibration, check_settings, companion_differences, load_calibration
-from qfc.diagnosers.isolation import ISOLATION_TESTS
+from qfc.diagnosers.isolation import (
+    ISOLATION_TESTS,
+    identification_into,
+    isolate_kernel,
+    rho_lambda_kernel,
+    sigma_kernel,
+    worst_case,
+)
 from qfc.diagnosers.reduced_ftsmo import ReducedFTSMO
-from qfc.diagnosers.testfunction import MovingAverage, Persistence, Trend
+from qfc.diagnosers.testfunction import MovingAverage, Persistence, Trend, average_step, persistence_step, trend_step
+from qfc.jit import kernel
 from qfc.messages import Diagnosis, Measurement, StateEstimate
 from qfc.model import QBall2Params
 from qfc.observers.hosm import DISCRETIZATIONS, LEVANT_RECURSIVE
@@ -120,6 +128,16 @@ class FaultDiagnoser(ResidualMonitor):
         self.min_thrust = settings["min_thrust"]
         self.isolation_test = settings["isolation_test"]
         self.loe_estimate = np.zeros((n_vehicles, 4))
+        self._no_trend = Trend(n_vehicles, 4, 1)  # the kernel's stand-in where no trend is taken
+        self._trend_state = self.trend if self.trend is not None else self._no_trend
+        self._constants = self._pack_constants()
+
+    def _pack_constants(self) -> np.ndarray:
+        """What :func:`_diagnose` reads and never changes, in one array: d_lower, d_upper, D (41), (40); m, Jx,
+        Jy, Jz, L, K_tau; M^-1 (row-major)."""
+        p, b = self.p, self.bounds
+        return np.concatenate([b.lower, b.upper, b.D, [p.mass, p.Jx, p.Jy, p.Jz, p.L, p.K_tau],
+                               iso.mixer_inverse(p).ravel()]).astype(float)
 
     @classmethod
     def from_config(cls, s: Section, params: QBall2Params, n: int, dt: float) -> FaultDiagnoser:
@@ -142,31 +160,85 @@ class FaultDiagnoser(ResidualMonitor):
                 "missed faults are possible; recalibrate (`qfc calibrate`) with this companion"]
 
     def step(self, meas: Measurement, est: StateEstimate, expected_thrust: np.ndarray, dt: float) -> Diagnosis:
-        chi3, mu = self.residuals(meas, expected_thrust, dt)
+        thrust = np.ascontiguousarray(expected_thrust, dtype=float)
+        chi3 = self.observer.step(meas.position, meas.eta1, thrust, dt).copy()
         if self.first_t is None:
             self.first_t = meas.t
         # A companion started in flight (restarted) waits start_time too: its observers start from that pose.
         active = meas.t - self.first_t >= self.start_time
-        cc = np.cos(meas.eta1[:, 0]) * np.cos(meas.eta1[:, 1])
-        sig = iso.sigma(mu, self.bounds)
-        rho, lam = iso.rho_lambda(mu, sig, self.D, cc, self.p)
-        if self.isolation_test == "worst_case":
-            trend = self.trend.step(mu) if self.trend is not None else None
-            rho_test, lam_test = iso.rho_lambda_worst_case(mu, self.bounds, cc, self.p, trend,
-                                                           self.model_uncertainty)
+        n = self.n
+        outputs = (np.empty((n, 4)), np.empty(n, dtype=np.bool_), np.empty((n, 4), dtype=np.bool_),
+                   np.empty((n, 4)), np.empty((n, 4)))
+        average, thrust_average, trend = self.residual_average, self.thrust_average, self._trend_state
+        _diagnose(chi3, thrust, np.ascontiguousarray(meas.eta1, dtype=float), active, self._constants,
+                  self.isolation_test == "worst_case", trend is not self._no_trend, self.min_thrust,
+                  self.model_uncertainty, average.buffer, average.total, average.samples, average.value,
+                  thrust_average.buffer, thrust_average.total, thrust_average.samples, thrust_average.value,
+                  trend.buffer, trend.received, trend.change, self.detection.samples, self.detection.output,
+                  self.detection.count, self.alarms.output, self.alarms.count, self.loe_estimate, *outputs)
+        mu, detected, alarms, f_hat, loe = outputs
+        return Diagnosis(chi3, mu, detected, alarms, f_hat, loe)
+
+
+@kernel
+def _diagnose(chi3, thrust, eta1, active, constants, worst_case_tests, with_trend, min_thrust, model_uncertainty,
+              average_buffer, average_total, average_samples, mu_state, thrust_buffer, thrust_total, thrust_samples,
+              thrust_mean, trend_buffer, trend_received, trend, persistence, detection, detection_count, alarms,
+              alarm_count, loe_estimate, mu, detected, alarms_out, f_hat, loe):  # pragma: no cover - compiled
+    """Steps 2-4 of the module docstring on the residuals ``chi3`` (N, 4) of this tick (one compiled call, for
+    the tick's cost at N = 1): the moving averages of the residuals and the thrusts, the trend, detection (40),
+    sigma (42), rho and lambda (43) or their worst-case form, Algorithms 1-2, the persistence rule and the
+    identification (45). ``constants`` = :meth:`FaultDiagnoser._pack_constants`. The state arrays are updated
+    in place; the tick's outputs go to ``mu``, ``detected``, ``alarms_out``, ``f_hat`` and ``loe``."""
+    lower, upper, D = constants[0:4], constants[4:8], constants[8:12]
+    mass, Jx, Jy, Jz, L, K_tau = constants[12], constants[13], constants[14], constants[15], constants[16], \
+        constants[17]
+    inertia = constants[13:16]
+    m_inv = constants[18:34].reshape((4, 4))
+    n = chi3.shape[0]
+    average_step(thrust, thrust_buffer, thrust_total, thrust_samples, thrust_mean)
+    average_step(chi3, average_buffer, average_total, average_samples, mu_state)
+    mu[:] = mu_state
+    cc = np.empty(n)
+    for v in range(n):
+        cc[v] = np.cos(eta1[v, 0]) * np.cos(eta1[v, 1])
+    sig = np.empty((n, 4))
+    sigma_kernel(mu, lower, upper, D, sig)
+    rho, lam = np.empty((n, 4)), np.empty((n, 2))
+    rho_lambda_kernel(mu, sig, D, cc, mass, Jx, Jy, Jz, L, K_tau, rho, lam)
+    if worst_case_tests:
+        if with_trend:
+            trend_step(mu, trend_buffer, trend_received, trend)
         else:
-            rho_test, lam_test = rho, lam
-        detected_now = iso.detect(mu, self.D) & active
-        # With the worst-case tests a rotor named by a residual's sign must pass its rho test too.
-        alarms_now = iso.isolate(mu, self.D, rho_test, lam_test, self.isolation_test == "worst_case")
-        alarms_now &= detected_now[:, None]
-        detected = self.detection.step(detected_now[:, None])[:, 0].copy()
-        alarms = self.alarms.step(alarms_now).copy()
-        # (45): rho_i of (43) is row i of M^-1 zeta^-1 (sigma - mu) (tests/test_fd_isolation.py checks
-        # iso.identify against it), so f_hat = A rho without forming the matrix every tick.
-        f_hat = np.where(alarms, rho, 0.0)
-        thrust = self.thrust_average.value
-        ok = thrust > self.min_thrust
-        ratio = np.clip(f_hat / np.where(ok, thrust, 1.0), 0.0, 1.0)
-        self.loe_estimate = np.where(alarms, np.where(ok, ratio, self.loe_estimate), 0.0)
-        return Diagnosis(chi3, mu, detected, alarms, f_hat, self.loe_estimate.copy())
+            trend[:] = 0.0
+        W = np.empty((n, 4, 4))
+        identification_into(m_inv, mass, inertia, cc, W)
+        rho_test, lam_test = np.empty((n, 4)), np.empty((n, 2))
+        worst_case(mu, trend, lower, upper, W, model_uncertainty, rho_test, lam_test)
+    else:
+        rho_test, lam_test = rho, lam
+    alarms_now = np.empty((n, 4), dtype=np.bool_)
+    isolate_kernel(mu, D, rho_test, lam_test, worst_case_tests, alarms_now)
+    detected_now = np.empty((n, 1), dtype=np.bool_)
+    for v in range(n):
+        exceeded = False
+        for c in range(4):
+            if abs(mu[v, c]) > D[c]:
+                exceeded = True
+        detected_now[v, 0] = exceeded and active
+        for c in range(4):
+            alarms_now[v, c] = alarms_now[v, c] and detected_now[v, 0]
+    persistence_step(detected_now, persistence, detection, detection_count)
+    persistence_step(alarms_now, persistence, alarms, alarm_count)
+    # (45): rho_i of (43) is row i of M^-1 zeta^-1 (sigma - mu) (tests/test_fd_isolation.py checks
+    # iso.identify against it), so f_hat = A rho without forming the matrix every tick.
+    for v in range(n):
+        detected[v] = detection[v, 0]
+        for i in range(4):
+            alarms_out[v, i] = alarms[v, i]
+            f_hat[v, i] = rho[v, i] if alarms[v, i] else 0.0
+            if not alarms[v, i]:
+                loe_estimate[v, i] = 0.0
+            elif thrust_mean[v, i] > min_thrust:  # else the last estimate is held (f/T is meaningless near T = 0)
+                loe_estimate[v, i] = min(max(f_hat[v, i] / thrust_mean[v, i], 0.0), 1.0)
+            loe[v, i] = loe_estimate[v, i]

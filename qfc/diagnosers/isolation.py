@@ -58,12 +58,12 @@ def sigma(mu: np.ndarray, bounds: DisturbanceBounds) -> np.ndarray:
     """
     mu = np.ascontiguousarray(mu, dtype=float)
     out = np.empty_like(mu)
-    _sigma(mu, bounds.lower, bounds.upper, bounds.D, out)
+    sigma_kernel(mu, bounds.lower, bounds.upper, bounds.D, out)
     return out
 
 
 @kernel
-def _sigma(mu, lower, upper, D, out):  # pragma: no cover - compiled
+def sigma_kernel(mu, lower, upper, D, out):  # pragma: no cover - compiled
     for v in range(mu.shape[0]):
         for c in range(mu.shape[1]):
             if not abs(mu[v, c]) > D[c]:
@@ -86,13 +86,13 @@ def rho_lambda(mu: np.ndarray, sig: np.ndarray, D: np.ndarray, cc: np.ndarray,
     mu = np.ascontiguousarray(mu, dtype=float)
     n = mu.shape[0]
     rho, lam = np.empty((n, 4)), np.empty((n, 2))
-    _rho_lambda(mu, np.ascontiguousarray(sig, dtype=float), np.asarray(D, dtype=float), contiguous(cc, (n,)),
+    rho_lambda_kernel(mu, np.ascontiguousarray(sig, dtype=float), np.asarray(D, dtype=float), contiguous(cc, (n,)),
                 p.mass, p.Jx, p.Jy, p.Jz, p.L, p.K_tau, rho, lam)
     return rho, lam
 
 
 @kernel
-def _rho_lambda(mu, sig, D, cc, mass, Jx, Jy, Jz, L, K_tau, rho, lam):  # pragma: no cover - compiled
+def rho_lambda_kernel(mu, sig, D, cc, mass, Jx, Jy, Jz, L, K_tau, rho, lam):  # pragma: no cover - compiled
     for v in range(mu.shape[0]):
         e_z, e_phi, e_theta, e_psi = (sig[v, Z] - mu[v, Z], sig[v, PHI] - mu[v, PHI], sig[v, THETA] - mu[v, THETA],
                                       sig[v, PSI] - mu[v, PSI])
@@ -150,7 +150,7 @@ def _algorithm_pairs(mu_n, D_n, rho_neg, rho_pos, lam, confirm, a_neg, a_pos):  
 
 
 @kernel
-def _isolate(mu, D, rho, lam, confirm, alarms):  # pragma: no cover - compiled
+def isolate_kernel(mu, D, rho, lam, confirm, alarms):  # pragma: no cover - compiled
     for v in range(mu.shape[0]):
         alarms[v, 0], alarms[v, 1] = _pair(mu[v, THETA], D[THETA], rho[v, 0], rho[v, 1], lam[v, 0], confirm)
         alarms[v, 2], alarms[v, 3] = _pair(mu[v, PHI], D[PHI], rho[v, 2], rho[v, 3], lam[v, 1], confirm)
@@ -160,7 +160,7 @@ def isolate(mu: np.ndarray, D: np.ndarray, rho: np.ndarray, lam: np.ndarray, con
     """Alarms A_1..A_4 by Algorithms 1 and 2, (N, 4) bool (``confirm``: see :func:`algorithm_pair`)."""
     mu = np.ascontiguousarray(mu, dtype=float)
     alarms = np.empty((mu.shape[0], 4), dtype=np.bool_)
-    _isolate(mu, np.asarray(D, dtype=float), np.ascontiguousarray(rho, dtype=float),
+    isolate_kernel(mu, np.asarray(D, dtype=float), np.ascontiguousarray(rho, dtype=float),
              np.ascontiguousarray(lam, dtype=float), bool(confirm), alarms)
     return alarms
 
@@ -173,11 +173,20 @@ def mixer_inverse(p: QBall2Params) -> np.ndarray:
 
 def identification_matrix(p: QBall2Params, cc: np.ndarray) -> np.ndarray:
     """M^-1 zeta^-1(chi1) of (45), (N, 4, 4)."""
-    m_inv = mixer_inverse(p)
-    zeta_inv = np.empty((cc.shape[0], 4))
-    zeta_inv[:, 0] = p.mass / cc
-    zeta_inv[:, 1:] = p.inertia
-    return m_inv[None, :, :] * zeta_inv[:, None, :]
+    cc = np.ascontiguousarray(cc, dtype=float)
+    W = np.empty((cc.shape[0], 4, 4))
+    identification_into(mixer_inverse(p), p.mass, np.asarray(p.inertia, dtype=float), cc, W)
+    return W
+
+
+@kernel
+def identification_into(m_inv, mass, inertia, cc, W):  # pragma: no cover - compiled
+    """W = M^-1 zeta^-1(chi1) of (45), (N, 4, 4), zeta^-1 = diag(m / (c_phi c_theta), Jx, Jy, Jz)."""
+    for v in range(cc.shape[0]):
+        for i in range(4):
+            W[v, i, 0] = m_inv[i, 0] * (mass / cc[v])
+            for j in range(1, 4):
+                W[v, i, j] = m_inv[i, j] * inertia[j - 1]
 
 
 def identify(alarms: np.ndarray, mu: np.ndarray, sig: np.ndarray, cc: np.ndarray, p: QBall2Params) -> np.ndarray:
@@ -217,13 +226,13 @@ def rho_lambda_worst_case(mu: np.ndarray, bounds: DisturbanceBounds, cc: np.ndar
     mu = np.ascontiguousarray(mu, dtype=float)
     n = mu.shape[0]
     rho, lam = np.empty((n, 4)), np.empty((n, 2))
-    _worst_case(mu, np.zeros_like(mu) if trend is None else np.ascontiguousarray(trend, dtype=float),
-                bounds.lower, bounds.upper, np.ascontiguousarray(W), float(model_uncertainty), rho, lam)
+    worst_case(mu, np.zeros_like(mu) if trend is None else np.ascontiguousarray(trend, dtype=float),
+               bounds.lower, bounds.upper, np.ascontiguousarray(W), float(model_uncertainty), rho, lam)
     return rho, lam
 
 
 @kernel
-def _worst_case(mu, trend, lower, upper, W, model_uncertainty, rho, lam):  # pragma: no cover - compiled
+def worst_case(mu, trend, lower, upper, W, model_uncertainty, rho, lam):  # pragma: no cover - compiled
     """rho_i = sum_j t_ij - u |t_ij|, t_ij = min(W_ij lo_j, W_ij hi_j), lo = lower - max(mu, mu + trend),
     hi = upper - min(mu, mu + trend); lambda_1, lambda_2 the same with the rows W_1 + W_2, W_3 + W_4."""
     lo, hi = np.empty(4), np.empty(4)

@@ -8,11 +8,17 @@ on samples: the mean of the last ``window`` samples (of the samples so far while
 Persistence: an output (the detection flag, an alarm A_i) changes only after the condition that asks for
 the change has held for ``samples`` consecutive samples (100 samples = 0.2 s in the thesis).
 Trend: how much the filtered residuals moved over a short horizon, for the isolation test.
+
+Each class keeps its state in arrays and steps it with a compiled kernel (qfc.jit), which the diagnoser's own
+kernel (qfc.diagnosers.fd) calls too: one implementation for both. A step updates the state in place: callers
+that keep an output across steps copy it.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from qfc.jit import kernel
 
 
 class MovingAverage:
@@ -25,22 +31,45 @@ class MovingAverage:
         self.window = window
         self.buffer = np.zeros((window, n_vehicles, channels))
         self.total = np.zeros((n_vehicles, channels))
-        self.count = 0  # samples received so far
+        self.samples = np.zeros(1, dtype=np.int64)  # samples received so far (an array: the kernels update it)
         self.value = np.zeros((n_vehicles, channels))
+
+    @property
+    def count(self) -> int:
+        return int(self.samples[0])
 
     @property
     def full(self) -> bool:
         return self.count >= self.window
 
     def step(self, x: np.ndarray) -> np.ndarray:
-        i = self.count % self.window
-        self.total += x - self.buffer[i]
-        self.buffer[i] = x
-        self.count += 1
-        if i == self.window - 1:  # once per window: exact sum, so rounding errors do not accumulate
-            self.total = self.buffer.sum(axis=0)
-        self.value = self.total / min(self.count, self.window)
+        average_step(np.ascontiguousarray(x, dtype=float), self.buffer, self.total, self.samples, self.value)
         return self.value
+
+
+@kernel
+def average_step(x, buffer, total, samples, value):  # pragma: no cover - compiled
+    """One sample ``x`` (N, m) into the ring ``buffer`` (window, N, m): running ``total``, ``value`` = the mean
+    of the last min(samples, window) samples. Once per window the total is summed again from the buffer, so that
+    rounding errors do not accumulate."""
+    window = buffer.shape[0]
+    i = samples[0] % window
+    for v in range(x.shape[0]):
+        for c in range(x.shape[1]):
+            total[v, c] += x[v, c] - buffer[i, v, c]
+            buffer[i, v, c] = x[v, c]
+    samples[0] += 1
+    if i == window - 1:
+        for v in range(x.shape[0]):
+            for c in range(x.shape[1]):
+                s = buffer[0, v, c]
+                for k in range(1, window):
+                    s += buffer[k, v, c]
+                total[v, c] = s
+    n = min(samples[0], window)
+    for v in range(x.shape[0]):
+        for c in range(x.shape[1]):
+            value[v, c] = total[v, c] / n
 
 
 class Persistence:
@@ -50,16 +79,27 @@ class Persistence:
         if samples < 1:
             raise ValueError(f"persistence must be >= 1 sample, got {samples}")
         self.samples = samples
-        self.output = np.zeros((n_vehicles, channels), dtype=bool)
+        self.output = np.zeros((n_vehicles, channels), dtype=np.bool_)
         self.count = np.zeros((n_vehicles, channels), dtype=np.int64)
 
     def step(self, condition: np.ndarray) -> np.ndarray:
-        asks = condition != self.output
-        self.count = np.where(asks, self.count + 1, 0)
-        flip = self.count >= self.samples
-        self.output = np.where(flip, condition, self.output)
-        self.count[flip] = 0
+        persistence_step(np.ascontiguousarray(condition, dtype=np.bool_), self.samples, self.output, self.count)
         return self.output
+
+
+@kernel
+def persistence_step(condition, samples, output, count):  # pragma: no cover - compiled
+    """``output`` follows ``condition`` (both (N, m) bool) once they have differed ``samples`` samples in a row;
+    ``count`` the samples they have differed."""
+    for v in range(condition.shape[0]):
+        for c in range(condition.shape[1]):
+            if condition[v, c] != output[v, c]:
+                count[v, c] += 1
+                if count[v, c] >= samples:
+                    output[v, c] = condition[v, c]
+                    count[v, c] = 0
+            else:
+                count[v, c] = 0
 
 
 class Trend:
@@ -74,13 +114,28 @@ class Trend:
             raise ValueError(f"trend horizon must be >= 1 sample, got {samples}")
         self.samples = samples
         self.buffer = np.zeros((samples, n_vehicles, channels))  # sample-major, as MovingAverage's
-        self.count = 0
+        self.received = np.zeros(1, dtype=np.int64)  # samples so far (an array: the kernels update it)
+        self.change = np.zeros((n_vehicles, channels))
+
+    @property
+    def count(self) -> int:
+        return int(self.received[0])
 
     def step(self, x: np.ndarray) -> np.ndarray:
-        i = self.count % self.samples
-        if self.count == 0:
-            self.buffer[:] = x[None, :, :]
-        change = x - self.buffer[i]
-        self.buffer[i] = x
-        self.count += 1
-        return change
+        trend_step(np.ascontiguousarray(x, dtype=float), self.buffer, self.received, self.change)
+        return self.change
+
+
+@kernel
+def trend_step(x, buffer, received, change):  # pragma: no cover - compiled
+    """``change`` = x - the sample ``buffer.shape[0]`` samples ago (the first sample until then)."""
+    horizon = buffer.shape[0]
+    i = received[0] % horizon
+    for v in range(x.shape[0]):
+        for c in range(x.shape[1]):
+            if received[0] == 0:
+                for k in range(horizon):
+                    buffer[k, v, c] = x[v, c]
+            change[v, c] = x[v, c] - buffer[i, v, c]
+            buffer[i, v, c] = x[v, c]
+    received[0] += 1

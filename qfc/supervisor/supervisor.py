@@ -41,8 +41,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from qfc.config import Section
-from qfc.controllers.rotor_failure import algorithm3, constraint_margins
+from qfc.controllers.rotor_failure import algorithm3, margins_into, rate_bounds
 from qfc.diagnosers.reduced_ftsmo import zeta_diagonal
+from qfc.jit import kernel
 from qfc.messages import (
     AttitudeReference,
     Diagnosis,
@@ -127,10 +128,17 @@ class Supervisor:
         self._confirmed = np.zeros(n_vehicles, dtype=bool)  # the Ch. 3 diagnoser has raised the failed rotor's alarm
         self.margins = np.full((n_vehicles, 3), np.nan)  # averaged (69), (71) margins
         self._violated = np.zeros(n_vehicles)  # s a constraint has been violated
+        self._bad69 = np.zeros(n_vehicles, dtype=np.bool_)  # this tick's (69), (71) violations
+        self._bad71 = np.zeros(n_vehicles, dtype=np.bool_)
+        self._rate_bounds = rate_bounds(params)
         self.touchdown = np.full(n_vehicles, np.nan)  # t of touchdown
         self.switched = np.zeros(n_vehicles, dtype=bool)  # a rotor was given up or taken back this tick
         # Hand-over slew limit: since when, and the thrusts of the last tick.
         self._handover_start = np.full(n_vehicles, -np.inf)
+        self._last_handover = -np.inf  # the latest of them
+        self._any_touchdown = False  # a vehicle has touched down (its rotors spin down)
+        self._idle = False  # the last decide() had nothing to do (_nothing_to_do)
+        self._shift_clear = True  # the bumpless transfer's memory is all zero (no loss, no suspicion)
         self._last_thrust = np.full((n_vehicles, 4), np.nan)
         self._shift_loe = np.zeros((n_vehicles, 4))  # gamma the observer's model had at the last transfer
         self._shift_suspected = np.zeros((n_vehicles, 4), dtype=bool)
@@ -154,6 +162,11 @@ class Supervisor:
         return None
 
     @property
+    def _touched_down(self) -> np.ndarray:
+        """(N,) bool: the vehicle has touched down (its rotors spin down)."""
+        return ~np.isnan(self.touchdown)
+
+    @property
     def mode(self) -> str:
         """Vehicle 0's mode name (telemetry, the GCS view)."""
         return MODES[int(self.modes[0])]
@@ -166,11 +179,12 @@ class Supervisor:
     def decide(self, meas: Measurement, est: StateEstimate, diagnosis: Diagnosis, fast: FaultEstimate | None,
                ref: Reference, dt: float) -> SupervisorDecision:
         s, t = self.s, meas.t
+        self._idle = False
         failed_before = self.failed.copy()
         with self._lock:
             requests, self._land_requests = self._land_requests, []
-        if (not requests and not np.any(diagnosis.alarms) and (fast is None or not np.any(fast.suspected))
-                and not np.any(self.failed) and not np.any(self.loe) and np.all(self.modes == NOMINAL)):
+        if (not requests and not diagnosis.alarms.any() and (fast is None or not fast.suspected.any())
+                and not self.failed.any() and not self.loe.any() and not self.modes.any()):  # NOMINAL is 0
             return self._nothing_to_do(ref)
         flying = self.modes < EMERGENCY_LANDING
         # 1. The gamma to accommodate.
@@ -264,6 +278,7 @@ class Supervisor:
         self._quiet[:] = 0.0
         self._attack_since[:] = np.inf
         self.switched = np.zeros(self.n, dtype=bool)
+        self._idle = True
         self.last = SupervisorDecision(self.modes.copy(), self.failed.copy(), self.loe.copy(), self.margins.copy(),
                                        ref)
         return self.last
@@ -287,6 +302,8 @@ class Supervisor:
         peak error of a 50 % loss grew from 0.17-0.35 m to 1.5-2.1 m.)
         ``thrust``: the healthy-rotor expectation.
         """
+        if self._idle and self._shift_clear:
+            return None  # nothing accommodated, suspected or switched, now or at the last transfer
         d_gamma = self.loe - self._shift_loe
         self._shift_loe = self.loe.copy()
         edges = switched = np.zeros(self.n, dtype=bool)
@@ -294,9 +311,10 @@ class Supervisor:
             # Also while landing: Case 3 gives the rotor up and starts the landing in the same tick (skipping the
             # transfer there pitched the vehicle past 40 deg in 0.6 s and lost it).
             switched = self.switched & (self.modes < LANDED)
-            edges = np.any(fast.suspected != self._shift_suspected, axis=1) & (self.modes < LANDED)
-            self._shift_suspected = fast.suspected.copy()
-        if not np.any(d_gamma) and not np.any(edges):
+            edges = (fast.suspected != self._shift_suspected).any(axis=1) & (self.modes < LANDED)
+            self._shift_suspected[:] = fast.suspected
+        self._shift_clear = not self._shift_loe.any() and not self._shift_suspected.any()
+        if not d_gamma.any() and not edges.any():
             return None
         wrench = (d_gamma * thrust) @ self._MT  # (sum f, tau) of the newly modelled loss
         shift = np.zeros((self.n, 6))
@@ -319,13 +337,18 @@ class Supervisor:
 
     def constrain(self, torque: np.ndarray) -> np.ndarray:
         """Algorithm 3 for the vehicles with a failed rotor."""
-        return algorithm3(torque, self.failed) if np.any(self.failed) else torque
+        return algorithm3(torque, self.failed) if self.failed.any() else torque
 
     def allocate(self, allocation, wrench: Wrench, t: float) -> RotorThrusts:
         """The allocation for this tick's decision, slew-limited at hand-overs and spun down after touchdown."""
-        self._handover_start[self.switched] = t
-        out = allocation.step(wrench, 1.0 - self.loe, self.failed)
-        if t - self._handover_start.max() >= self.s.handover_time and np.isnan(self.touchdown).all():
+        if self.switched.any():
+            self._handover_start[self.switched] = t
+            self._last_handover = t
+        if self.loe.any() or self.failed.any():
+            out = allocation.step(wrench, 1.0 - self.loe, self.failed)
+        else:  # nothing accommodated or given up: the plain allocation (the same numbers, fewer steps)
+            out = allocation.step(wrench)
+        if t - self._last_handover >= self.s.handover_time and not self._any_touchdown:
             self._last_thrust = out.thrust.copy()  # no hand-over under way, no touchdown: nothing to shape
             return out
         moving = np.flatnonzero((t - self._handover_start < self.s.handover_time) & ~np.isnan(self._last_thrust[:, 0]))
@@ -333,8 +356,8 @@ class Supervisor:
             limit = self.s.handover_rate * self.dt
             prev = self._last_thrust[moving]
             out.thrust[moving] = prev + np.clip(out.thrust[moving] - prev, -limit, limit)
-        down = ~np.isnan(self.touchdown)
-        if np.any(down):
+        down = self._touched_down
+        if down.any():
             ramp = np.clip(1.0 - (t - self.touchdown[down]) / self.landing.s.spin_down_time, 0.0, 1.0)
             out.thrust[down] *= ramp[:, None]
         self._last_thrust = out.thrust.copy()
@@ -343,19 +366,12 @@ class Supervisor:
     def monitor(self, att: AttitudeReference, est: StateEstimate, meas: Measurement, dt: float) -> None:
         """Constraint margins (69), (71) of this tick; a violation held ``violation_hold`` starts the landing."""
         s = self.s
-        raw = constraint_margins(self.failed, est, att, self.p)
         a = 1.0 if s.margin_window <= 0 else min(1.0, dt / s.margin_window)
-        fresh = np.isnan(self.margins)
-        self.margins = np.where(fresh, raw, self.margins + a * (raw - self.margins))
-        failed = self.failed > 0
-        if not failed.any():  # (69) is NaN, (71) is not acted on: no violation
-            self._violated[:] = 0.0
-            return
-        bad69 = failed & (self.margins[:, 0] < -s.tolerance_69)
-        bad71 = failed & np.any(self.margins[:, 1:] < -s.tolerance_71, axis=1)
-        self._violated = np.where(bad69 | bad71, self._violated + dt, 0.0)
-        if not s.auto_land:
-            return
+        bad69, bad71 = self._bad69, self._bad71
+        if not _monitor(self.failed, est.eta2, est.eta3, att.accelerations, self.p.Xi, self.p.Lambda_eta,
+                        self._rate_bounds, a, s.tolerance_69, s.tolerance_71, dt, self.margins, self._violated, bad69,
+                        bad71) or not s.auto_land:
+            return  # no rotor failed ((69) is NaN, (71) is not acted on), or nothing is acted on
         start = (self._violated >= s.violation_hold) & (self.modes == ROTOR_FAILURE)
         for v in np.flatnonzero(start):
             which = (f"(69) margin {self.margins[v, 0]:.2f} rad/s^2" if bad69[v] else
@@ -385,8 +401,35 @@ class Supervisor:
                 & (np.abs(est.xi2[:, 2]) < ls.touchdown_speed) & (self.landing.descent_left(t) < 0.05))
         for v in np.flatnonzero(down):
             self.touchdown[v] = t
+            self._any_touchdown = True
             self._transition(int(v), LANDED, t, f"touchdown: z {est.xi1[v, 2]:.3f} m, z' {est.xi2[v, 2]:.2f} m/s; "
                                                 f"rotors spun down over {ls.spin_down_time:g} s")
 
 
 _SOURCE = {0: "none", 1: "Ch. 3 identification (45)", 2: "fast estimate"}
+
+
+@kernel
+def _monitor(failed, eta2, eta3, accelerations, Xi, Lambda_eta, bounds, alpha, tolerance_69, tolerance_71, dt,
+             margins, violated, bad69, bad71):  # pragma: no cover - compiled
+    """:meth:`Supervisor.monitor`'s arithmetic: this tick's margins (qfc.controllers.rotor_failure.margins_into)
+    averaged into ``margins`` with weight ``alpha`` (taken as they are where the average is NaN); where a rotor
+    has failed, ``violated`` counts the time a margin has been below -tolerance (else 0). Returns whether any
+    vehicle has a failed rotor."""
+    n = failed.shape[0]
+    raw = np.empty((n, 3))
+    margins_into(failed, eta2, eta3, accelerations, Xi, Lambda_eta, bounds, raw)
+    any_failed = False
+    for v in range(n):
+        for c in range(3):
+            m = margins[v, c]
+            margins[v, c] = raw[v, c] if np.isnan(m) else m + alpha * (raw[v, c] - m)
+        any_failed = any_failed or failed[v] > 0
+    for v in range(n):
+        if not any_failed:
+            violated[v], bad69[v], bad71[v] = 0.0, False, False
+            continue
+        bad69[v] = failed[v] > 0 and margins[v, 0] < -tolerance_69
+        bad71[v] = failed[v] > 0 and (margins[v, 1] < -tolerance_71 or margins[v, 2] < -tolerance_71)
+        violated[v] = violated[v] + dt if bad69[v] or bad71[v] else 0.0
+    return any_failed

@@ -12,6 +12,10 @@ Every datagram is parsed on its own (a truncated one cannot poison the next). Wh
 from an unexpected sender or address, unsigned or wrongly signed or replayed (on an endpoint with a signing
 key, qfc.wire.signing), or carries NaN/inf is dropped and counted in :class:`WireCounters`; a dropped datagram
 changes nothing.
+
+ATT_POS_MOCAP and HIL_ACTUATOR_CONTROLS, 500 Hz each way, are packed and parsed by qfc.wire.fastpath: byte for byte
+what pymavlink packs, the same message objects it parses; every other message, and every datagram that is not
+one well-formed frame of those two, goes through pymavlink as before.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-from qfc.wire import frames  # noqa: E402
+from qfc.wire import fastpath, frames  # noqa: E402
 from qfc.wire import signing as link_signing  # noqa: E402
 
 PLANT_SYSID = 1
@@ -249,6 +253,7 @@ class Endpoint:
         if signing is not None:
             self._verifier = link_signing.SignatureVerifier(signing)
             link_signing.sign_outgoing(self._packer, signing, link_id)
+        self._fast_packer = fastpath.FramePacker(self._packer)  # the two 500 Hz messages, byte for byte
         self._parser = mavlink2.MAVLink(None)
         self._parser.robust_parsing = True
 
@@ -269,13 +274,19 @@ class Endpoint:
         if self._verifier is not None:
             link_signing.refresh_timestamp(self._packer)
         try:
-            self.sock.sendto(msg.pack(self._packer), target)
+            data = self._fast_packer.pack(msg)
+            if data is None:
+                data = msg.pack(self._packer)
+            self.sock.sendto(data, target)
         except (OSError, OverflowError, struct.error):  # no route; a value a MAVLink field cannot hold
             self.counters["send_failed"] += 1
             return False
         return True
 
     def _parse(self, data: bytes) -> list[mavlink2.MAVLink_message]:
+        fast = fastpath.decode_frame(data, self._parser)  # one good pose or command frame; else pymavlink's parse
+        if fast is not None:
+            return [fast]
         p = self._parser
         p.buf = bytearray()
         p.buf_index = 0

@@ -94,7 +94,7 @@ class FanGusts:
         """(d_xi, d_eta) of the N = ``n`` vehicles over the next step, each in its own gusts."""
         a = np.exp(-dt / self.tau)
         noise = self.sigma * np.sqrt(1.0 - a * a) * self.noise.draw()[:, 0]
-        self.speed = np.clip(self.mean + a * (self.speed - self.mean) + noise, self.lo, self.hi)
+        self.speed = np.minimum(np.maximum(self.mean + a * (self.speed - self.mean) + noise, self.lo), self.hi)
         d_xi = self.gain * self.direction * self.speed[:, None]
         return d_xi, np.zeros((n, 3))
 

@@ -25,6 +25,7 @@ from collections import deque
 
 import numpy as np
 
+from qfc.jit import kernel
 from sitl.noise import NormalStreams, UniformStreams
 
 
@@ -115,11 +116,18 @@ class MotionCapture:
         self.delay_steps = self._steps(latency - self.jitter)  # the least delay: poses known this far ahead
         self.max_delay_steps = self._steps(latency + self.jitter)
         span = self.max_delay_steps - self.delay_steps
-        self._samples: deque[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=span + 2)
+        # The samples a frame can still be made of: the last ``window``, sample k in slot k % window (steps are
+        # recorded in order), as arrays (allocated at the first sample, when N is known).
+        self.window = span + 2
+        self._index = np.full(self.window, -1)  # the step of each slot's sample, -1: none yet
+        self._positions = np.empty((self.window, 0, 3))  # (window, N, 3)
+        self._etas = np.empty((self.window, 0, 3))
+        self._arrivals = np.empty((self.window, 0), dtype=np.int64)  # (window, N): the step each sample arrives at
         self._frames: deque[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=self.delay_steps + 2)
         self._resolved = -1  # the last step whose frame is known
         self._newest: np.ndarray | None = None  # (N,) index of the newest sample that arrived (delivered or not)
         self._held: tuple[np.ndarray, np.ndarray] | None = None  # the last delivered pose
+        self._kept = np.zeros(0, dtype=np.bool_)  # (N,) no frame dropped: the drops of a link without them
         self.sent = 0  # vehicle-frames delivered
         self.lost = 0  # vehicle-frames not delivered (dropped, or nothing new arrived)
 
@@ -139,8 +147,7 @@ class MotionCapture:
     def record(self, k: int, position: np.ndarray, eta1: np.ndarray) -> None:
         """The camera's noisy sample of the true pose ((N, 3), (N, 3)) at step k; resolves the frames of the
         steps up to k + delay_steps (no later sample can reach them)."""
-        p = position.copy()
-        e = eta1.copy()
+        p, e = position, eta1  # read only: the sample is copied into its slot
         if self.noise is not None and self.noise.width:
             draw = self.noise.draw()
             if self.position_sigma > 0:
@@ -153,10 +160,18 @@ class MotionCapture:
         if self.jitter > 0:
             u = self.jitter_noise.draw()[:, 0]
             late = np.ceil((self.latency + self.jitter * (2.0 * u - 1.0)) / self.step - 1e-9).astype(int)
-            arrival = k + np.clip(late, self.delay_steps, self.max_delay_steps)
+            arrival = k + np.minimum(np.maximum(late, self.delay_steps), self.max_delay_steps)  # np.clip's numbers
         else:
-            arrival = np.full(n, k + self.delay_steps)
-        self._samples.append((k, p, e, arrival))
+            arrival = k + self.delay_steps
+        if self._positions.shape[1] != n:
+            self._positions = np.empty((self.window, n, 3))
+            self._etas = np.empty((self.window, n, 3))
+            self._arrivals = np.empty((self.window, n), dtype=np.int64)
+        slot = k % self.window
+        self._index[slot] = k
+        self._positions[slot] = p
+        self._etas[slot] = e
+        self._arrivals[slot] = arrival
         for m in range(self._resolved + 1, k + self.delay_steps + 1):
             self._frames.append((m, *self._resolve(m, n)))
         self._resolved = k + self.delay_steps
@@ -165,32 +180,26 @@ class MotionCapture:
         """(position, eta1, delivered) of the frame of step m."""
         if not self.lossy:  # one sample per step, in order: the sample of step max(0, m - delay)
             want = max(0, m - self.delay_steps)
-            for index, p, e, _ in self._samples:
-                if index == want:
-                    return p, e, np.ones(n, dtype=bool)
-            raise LookupError(f"mocap sample of step {want} is not recorded")
-        index = np.array([s[0] for s in self._samples])
-        arrived = np.stack([s[3] for s in self._samples]) <= m  # (W, N)
-        newest_slot = np.where(arrived, np.arange(len(index))[:, None], -1).max(axis=0)  # (N,)
-        newest = np.where(newest_slot >= 0, index[np.maximum(newest_slot, 0)], -1)
-        positions = np.stack([s[1] for s in self._samples])
-        etas = np.stack([s[2] for s in self._samples])
-        rows = np.arange(n)
-        slot = np.maximum(newest_slot, 0)
-        p, e = positions[slot, rows], etas[slot, rows]
+            slot = want % self.window
+            if self._index[slot] != want:
+                raise LookupError(f"mocap sample of step {want} is not recorded")
+            return self._positions[slot].copy(), self._etas[slot].copy(), np.ones(n, dtype=bool)
         if self._newest is None:
             self._newest = np.full(n, -1)
-            self._held = (positions[0].copy(), etas[0].copy())
-        # Before the first sample arrives the sample of step 0 is repeated, as without the link effects.
-        fresh = (newest > self._newest) | (newest < 0)
-        self._newest = np.maximum(self._newest, newest)
-        delivered = fresh if self.drops is None else fresh & ~self.drops.step()
+            oldest = int(self._index[self._index >= 0].min()) % self.window
+            self._held = (self._positions[oldest].copy(), self._etas[oldest].copy())
+        if self.drops is not None:
+            lost = self.drops.step()
+        else:
+            if len(self._kept) != n:
+                self._kept = np.zeros(n, dtype=np.bool_)
+            lost = self._kept
         held_p, held_e = self._held
-        p = np.where(delivered[:, None], p, held_p)
-        e = np.where(delivered[:, None], e, held_e)
-        self._held = (p, e)
-        self.sent += int(delivered.sum())
-        self.lost += int(n - delivered.sum())
+        p, e, delivered = _lossy_frame(m, self._index, self._arrivals, self._positions, self._etas, lost,
+                                       self._newest, held_p, held_e)
+        sent = int(np.count_nonzero(delivered))
+        self.sent += sent
+        self.lost += n - sent
         return p, e, delivered
 
     def _frame(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -208,3 +217,38 @@ class MotionCapture:
     def delivered(self, k: int) -> np.ndarray:
         """(N,) bool: a new frame reaches the companion at step k."""
         return self._frame(k)[2]
+
+
+@kernel
+def _lossy_frame(m, index, arrivals, positions, etas, lost, newest, held_p, held_e):  # pragma: no cover - compiled
+    """The frame of step m over a link with effects (module docstring), per vehicle v: the newest sample that has
+    arrived by m (the largest step index[w] of the slots w with arrivals[w, v] <= m; before any has arrived, the
+    oldest sample kept) is delivered if it is newer than ``newest[v]`` (or none has arrived yet) and the frame is
+    not ``lost[v]``; a frame not delivered repeats the last delivered pose (held_p, held_e). Updates ``newest``
+    and the held pose in place; returns (position (N, 3), eta1 (N, 3), delivered (N,)), new arrays."""
+    n = arrivals.shape[1]
+    position = np.empty((n, 3))
+    eta1 = np.empty((n, 3))
+    delivered = np.empty(n, dtype=np.bool_)
+    oldest = -1
+    for w in range(index.shape[0]):
+        if index[w] >= 0 and (oldest < 0 or index[w] < index[oldest]):
+            oldest = w
+    for v in range(n):
+        slot = -1
+        for w in range(index.shape[0]):
+            if index[w] >= 0 and arrivals[w, v] <= m and (slot < 0 or index[w] > index[slot]):
+                slot = w
+        fresh = slot < 0 or index[slot] > newest[v]
+        if slot >= 0:
+            newest[v] = max(newest[v], index[slot])
+        else:
+            slot = oldest  # before the first sample arrives the sample of step 0 is repeated
+        delivered[v] = fresh and not lost[v]
+        for c in range(3):
+            if delivered[v]:
+                held_p[v, c] = positions[slot, v, c]
+                held_e[v, c] = etas[slot, v, c]
+            position[v, c] = held_p[v, c]
+            eta1[v, c] = held_e[v, c]
+    return position, eta1, delivered

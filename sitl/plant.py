@@ -22,11 +22,12 @@ import numpy as np
 from qfc.config import ConfigError, Section, load_toml, merge, resolve
 from qfc.model import QBall2Params
 from sitl.disturbances import FanGusts, SinusoidDisturbance
-from sitl.dynamics import ETA1, ETA2, ROTORS, STATE_SIZE, XI1, XI2, QuadrotorDynamics
+from sitl.dynamics import ETA1, ROTORS, STATE_SIZE, XI1, QuadrotorDynamics
 from sitl.faults import FaultSchedule
 from sitl.mocap import GilbertElliott, MarkerSwaps, MotionCapture
 from sitl.noise import NormalStreams, UniformStreams
 from sitl.rotors import ROTOR_MODELS, Battery, BatterySettings, GroundEffect, Rotors
+from sitl.truthlog import COLUMNS
 from sitl.vehicle import VehicleSpread, draw_vehicles
 
 # A vehicle's generators are seeded with [seed, stream]; each random effect has its own stream. (The vehicle
@@ -285,11 +286,12 @@ class Plant:
             d_xi += a
             d_eta += b
         self.d_xi, self.d_eta = d_xi, d_eta
-        self.gamma = np.broadcast_to(self.faults.gamma(t), (n, 4))
+        # Every input (N, k) and C-contiguous: what the dynamics' kernels take without a copy.
+        self.gamma = np.repeat(self.faults.gamma(t)[None, :], n, axis=0)
         if self.battery is not None:
             factor = self.battery.factor
             self.rotor_gain = factor * self._efficiency if self._efficiency is not None else \
-                np.broadcast_to(factor, (n, 4))
+                np.repeat(factor, 4, axis=1)
 
     def measurement(self, k: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Pose the companion receives at step k (default: now), ((N, 3) position, (N, 3) Euler angles); where
@@ -354,20 +356,13 @@ class Plant:
     def truth_rows(self) -> np.ndarray:
         """(N, len(COLUMNS)): every vehicle's log row of the current instant, in sitl.truthlog.COLUMNS order."""
         s = self.state
-        delivered = self.delivered_thrust()
-        return np.concatenate(
-            [
-                np.full((self.n, 1), self.t),
-                s[:, XI1],
-                s[:, XI2],
-                s[:, ETA1],
-                s[:, ETA2],
-                self.thrust_cmd,
-                delivered,
-                self.gamma,
-                self.d_xi,
-                self.d_eta,
-                self.dynamics.contact(self.state).astype(float)[:, None],
-            ],
-            axis=1,
-        )
+        rows = np.empty((self.n, len(COLUMNS)))
+        rows[:, 0] = self.t
+        rows[:, 1:13] = s[:, 0:12]  # xi1, xi2, eta1, eta2
+        rows[:, 13:17] = self.thrust_cmd
+        rows[:, 17:21] = self.delivered_thrust()
+        rows[:, 21:25] = self.gamma
+        rows[:, 25:28] = self.d_xi
+        rows[:, 28:31] = self.d_eta
+        rows[:, 31] = self.dynamics.contact(s)
+        return rows

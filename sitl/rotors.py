@@ -14,6 +14,8 @@ import numpy as np
 from qfc.config import Section
 
 ROTOR_MODELS = ("lag", "esc")
+# Rotors.code: how the compiled plant step (sitl.dynamics) tells the laws apart.
+ROTOR_IDEAL, ROTOR_LAG, ROTOR_ESC = 0, 1, 2
 
 
 class Rotors:
@@ -43,6 +45,12 @@ class Rotors:
     @property
     def ideal(self) -> bool:
         return self.bandwidth is None
+
+    @property
+    def code(self) -> int:
+        """ROTOR_IDEAL (T = c), ROTOR_LAG (x = T, x' = omega_r (c - x)) or ROTOR_ESC (x' = omega_r (sqrt(c) - x),
+        T = x^2): the law as a number, for the compiled step."""
+        return ROTOR_IDEAL if self.ideal else ROTOR_ESC if self.speed else ROTOR_LAG
 
     def setpoint(self, command: np.ndarray) -> np.ndarray:
         """x_sp of a command (held over a step)."""

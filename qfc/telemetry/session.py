@@ -19,6 +19,7 @@ DEFAULT_COMPANION_ENDPOINT = "tcp/127.0.0.1:7450"
 ROLES = ("companion", "plant", "ground")
 RETRY = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}  # connect/retry of every session
 MODES = ("peer", "client")
+PUBLISHERS = ("process", "thread")  # where the loop's samples are encoded and put (qfc/telemetry/publisher.py)
 
 
 @dataclass
@@ -60,7 +61,9 @@ def open_session(settings: SessionSettings, router: bool = False):
 
 @dataclass
 class TelemetryConfig:
-    """The [telemetry] settings: vehicle name, rates, queue, and one SessionSettings per role."""
+    """The [telemetry] settings: vehicle name, rates, queue, one SessionSettings per role, and where the samples
+    are encoded and put: ``publisher = "process"`` (a process of its own, the default) or ``"thread"`` (a thread
+    of the loop's process, which then shares its GIL)."""
 
     vehicle: str = "qball2"
     state_rate_hz: float = 100.0
@@ -68,6 +71,7 @@ class TelemetryConfig:
     queue_length: int = 4096
     sessions: dict[str, SessionSettings] = field(default_factory=dict)
     source: str = ""
+    publisher: str = "process"
 
     @classmethod
     def load(cls, name: str | Path = "default") -> TelemetryConfig:
@@ -77,7 +81,8 @@ class TelemetryConfig:
     @classmethod
     def from_table(cls, table: dict[str, Any], source: str) -> TelemetryConfig:
         root = Section(table, source).sub("telemetry")
-        root.check_known({"vehicle", "mode", "state_rate_hz", "health_rate_hz", "queue_length", *ROLES})
+        root.check_known({"vehicle", "mode", "state_rate_hz", "health_rate_hz", "queue_length", "publisher",
+                          *ROLES})
         vehicle = root.string("vehicle", "qball2")
         try:
             check_vehicle(vehicle)
@@ -92,7 +97,8 @@ class TelemetryConfig:
                                              _endpoints(s, "connect"))
         return cls(vehicle, root.number("state_rate_hz", 100.0, lo=0.0, lo_open=True, hi=1000.0),
                    root.number("health_rate_hz", 10.0, lo=0.0, lo_open=True, hi=1000.0),
-                   root.integer("queue_length", 4096, lo=1), sessions, source)
+                   root.integer("queue_length", 4096, lo=1), sessions, source,
+                   root.string("publisher", "process", choices=PUBLISHERS))
 
     def session(self, role: str, *, mode: str | None = None, listen: list[str] | None = None,
                 connect: list[str] | None = None) -> SessionSettings:

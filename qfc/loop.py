@@ -39,7 +39,7 @@ from qfc.messages import (
 )
 from qfc.model import QBall2Params, mixer_matrix
 from qfc.observers.reacquire import REACQUIRE_WINDOW
-from qfc.pose_gate import PoseGate
+from qfc.pose_gate import HeldPose, PoseGate, Prediction, predict
 from qfc.realtime import LoopRuntime, LoopSettings
 from qfc.supervisor.landing import trajectory_centre
 from qfc.timing import LatencyRecord, StageTimes
@@ -460,7 +460,11 @@ class Companion:
 
         A rejected pose changes nothing (clock, yaw unwrapper, observer); in lockstep, where the plant waits for
         an answer to every pose, one with a plausible time stamp is still answered, from a coasted measurement
-        (FlightStack.coasted_measurement) or, once the loss is the failsafe's, from the failsafe law."""
+        (FlightStack.coasted_measurement) or, once the loss is the failsafe's, from the failsafe law. In lockstep a
+        pose the gate cannot place at once (after frames the link dropped: stamped past its window, or refused and
+        not the next one) waits, unanswered, for the next pose to say whether it is the plant's (qfc.pose_gate:
+        the pose after it or its resend; then it is answered first) or a crafted one (a pose stamped before it;
+        then it is dropped)."""
         stages = self.stack.stages
         stages.start()
         pose = wire.decode_pose(msg)
@@ -477,17 +481,60 @@ class Companion:
             else:
                 self.endpoint.counters["time_backwards"] += 1
             return False
-        reason = self.gate.check(pose, received)
+        held = self.gate.take_held()
+        if held is not None:
+            if not self.gate.confirms(held, pose.time_usec):
+                self._refuse(held.reason, answered=False)
+            else:
+                flown = self._fly_held(held, received)
+                if held.pose.time_usec == pose.time_usec:  # the plant's resend of it: answered now
+                    return flown
+                stages.start()  # this pose's own tick
+        predicted = self._predicted(pose.time_usec)
+        reason = self.gate.check(pose, received, predicted=predicted)
         stages.mark("gate")
         if reason is not None:
-            self.gate.reject(reason)
-            self.endpoint.counters["nonfinite" if reason == "nonfinite" else "out_of_range"] += 1
-            self.endpoint.counters["gate_" + reason] += 1
+            if self.lockstep and self.gate.holds(pose.time_usec):
+                self.gate.hold(pose, reason)
+                return False
+            self._refuse(reason)
             if self.lockstep and self.gate.is_next(pose.time_usec):
                 self._coast(pose.time_usec, received)
             return False
+        return self._fly(pose, received, predicted)
+
+    def _predicted(self, time_usec: int) -> Prediction | None:
+        """Where the observer expects the vehicle at pose stamp ``time_usec``, for the pose gate (qfc.pose_gate
+        predict); None while the failsafe flies or the poses are being blended back in after it (the stack then
+        follows the coasted or the blended pose, not the measured one)."""
+        if self.failsafe.active or self._reacquire is not None:
+            return None
+        return predict(self.stack, time_usec * 1e-6)
+
+    def _refuse(self, reason: str, answered: bool = True) -> None:
+        """Count a pose the gate refused, by reason (the gate's and the wire's counters); ``answered`` False: a held
+        pose dropped as not the plant's."""
+        self.gate.reject(reason, answered)
+        self.endpoint.counters["nonfinite" if reason == "nonfinite" else "out_of_range"] += 1
+        self.endpoint.counters["gate_" + reason] += 1
+
+    def _fly_held(self, held: HeldPose, received: float) -> bool:
+        """Lockstep: answer the held pose that the plant's stream confirmed as its own: checked again without the
+        time window (its stamp came after frames the link dropped) and flown, or refused and coasted; True if it
+        was flown."""
+        predicted = self._predicted(held.pose.time_usec)
+        reason = self.gate.check(held.pose, received, confirmed=True, predicted=predicted)
+        if reason is None:
+            return self._fly(held.pose, received, predicted)
+        self._refuse(reason)
+        self._coast(held.pose.time_usec, received)
+        return False
+
+    def _fly(self, pose: wire.Pose, received: float, predicted: Prediction | None) -> bool:
+        """Fly a pose the gate accepted (checked with ``predicted``) and answer it."""
+        stages = self.stack.stages
         lost_for = self._lost_for(pose.time_usec, received)
-        self.gate.accept(pose, received)  # when it arrived, for the real-time checks
+        self.gate.accept(pose, received, predicted)  # when it arrived, for the real-time checks
         if self.last_sent is not None:
             received = max(received, self.last_sent)  # a pose queued behind the previous tick starts now
         self.last_time_usec = pose.time_usec

@@ -3,6 +3,7 @@
     [scenario]   description, duration (s), seed, profile (configs/sitl/), companion (configs/companion/),
                  base (another scenario this one starts from)
     [plant] [mocap] [disturbances] [gusts] [[faults]]        -> override the plant profile
+    [vehicle_spread] [battery] [ground_effect]               -> (the realism tables, docs/realism.md)
     [trajectory] [observer] [position_controller] [attitude_controller] [allocation]
                                                              -> override the companion config
 
@@ -19,7 +20,7 @@ from typing import Any
 
 from qfc.config import ConfigError, Section, load_toml, merge, resolve
 
-PLANT_TABLES = ("plant", "mocap", "disturbances", "gusts", "faults")
+PLANT_TABLES = ("plant", "mocap", "disturbances", "gusts", "faults", "vehicle_spread", "battery", "ground_effect")
 COMPANION_TABLES = (
     "vehicle", "trajectory", "observer", "position_controller", "attitude_controller", "allocation", "actuators",
     "diagnoser", "fault_estimator", "supervisor", "pose_gate", "failsafe",

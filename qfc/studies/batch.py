@@ -10,20 +10,27 @@ with the batch size and which the sliding-mode laws' sign() terms amplify over a
 
 The truth is kept per tick only when asked (``keep_truth``: (steps, N, columns) floats, 0.26 MB per vehicle
 and second); campaigns score on the fly through ``on_tick``.
+
+A plant whose motion-capture link has effects (qfc.sim.link_effects: latency jitter, dropped frames, outliers;
+the ``lab`` profile) delivers each vehicle's poses at its own steps, and a vehicle without a pose is not stepped
+(its next step spans the gap), as in the single flight and the two-process lockstep flight (qfc.sim.LockstepPoses).
+The stack's modules take one time step for all their vehicles, so vehicles whose poses arrive at different steps
+cannot share one: there each vehicle has its own one-vehicle stack, flown by LockstepPoses (the plant stays one
+batch), and row i is the single flight of seed i bit for bit, for any N, at the single flights' cost per vehicle.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any
 
 import numpy as np
 
 from qfc.loop import FlightStack, TickRecord
 from qfc.messages import Measurement
-from qfc.sim import build
+from qfc.sim import LockstepPoses, build, link_effects
 from qfc.wire import mavlink as wire
 from qfc.wire.frames import YawUnwrapper
 from sitl.plant import Plant
@@ -32,7 +39,8 @@ from sitl.truthlog import COLUMNS
 
 @dataclass
 class BatchFlight:
-    """A batch flight's outcome: the truth per column as (steps, N) if kept, and the stepped objects."""
+    """A batch flight's outcome: the truth per column as (steps, N) if kept, and the stepped objects (``stack``:
+    the N-vehicle stack, or vehicle 0's where each vehicle has its own, all in ``stacks``)."""
 
     seeds: list[int]
     steps: int
@@ -40,6 +48,7 @@ class BatchFlight:
     stack: FlightStack
     plant: Plant
     truth: dict[str, np.ndarray] | None
+    stacks: list[FlightStack] = field(default_factory=list)
 
     @property
     def vehicle_steps_per_s(self) -> float:
@@ -57,9 +66,13 @@ def fly_batch(scenario: str, seeds: Sequence[int], duration: float | None = None
               keep_truth: bool = True,
               on_tick: Callable[[TickRecord, Plant], None] | None = None) -> BatchFlight:
     """Fly ``scenario`` for every seed at once (module docstring); ``on_tick(record, plant)`` after each step's
-    companion tick, with the plant at the instant the pose was taken."""
+    companion tick, with the plant at the instant the pose was taken. Over a link with effects each vehicle ticks
+    only where its pose was delivered (``plant.pose_delivered()``): a vehicle without one this step repeats the
+    rows of its last tick (before its first: NaN, zero), and a step at which no vehicle ticked has no call."""
     plant, stack = build(scenario, seeds, duration, companion, companion_overrides, plant_overrides)
     n, cfg = plant.n, plant.cfg
+    if link_effects(cfg):
+        return _fly_lossy(plant, stack, [int(s) for s in seeds], keep_truth, on_tick)
     unwrap = YawUnwrapper(n)
     n_steps = int(round(cfg.duration / cfg.step))
     rows = np.empty((n_steps, n, len(COLUMNS))) if keep_truth else None
@@ -80,4 +93,70 @@ def fly_batch(scenario: str, seeds: Sequence[int], duration: float | None = None
         plant.step(command)
     wall = time.perf_counter() - start
     truth = {name: rows[:, :, i] for i, name in enumerate(COLUMNS)} if rows is not None else None
-    return BatchFlight([int(s) for s in seeds], n_steps, wall, stack, plant, truth)
+    return BatchFlight([int(s) for s in seeds], n_steps, wall, stack, plant, truth, [stack])
+
+
+def _fly_lossy(plant: Plant, stack: FlightStack, seeds: list[int], keep_truth: bool,
+               on_tick: Callable[[TickRecord, Plant], None] | None) -> BatchFlight:
+    """A batch flight over a link with effects (module docstring): one LockstepPoses and one-vehicle stack per
+    vehicle, the plant one batch."""
+    n, cfg = plant.n, plant.cfg
+    stacks = [FlightStack(stack.config, stack.source, stack.p, 1, cfg.step, quiet=True) for _ in range(n)]
+    poses = [LockstepPoses(s, cfg.step) for s in stacks]
+    n_steps = int(round(cfg.duration / cfg.step))
+    rows = np.empty((n_steps, n, len(COLUMNS))) if keep_truth else None
+    t_max = cfg.vehicle.T_max
+    command = np.zeros((n, 4))  # the lockstep plant holds zero thrust until the companion's first answer
+    last: list[TickRecord | None] = [None] * n
+    start = time.perf_counter()
+    for k in range(n_steps):
+        delivered = plant.pose_delivered()
+        position, eta1 = wire.quantized_pose(*plant.measurement())
+        stamp = int(round(plant.t * 1e6))
+        ticked = False
+        for i in np.flatnonzero(delivered):
+            record = poses[i].tick(wire.Pose(stamp, position[i], eta1[i]))
+            if record is not None:
+                command[i] = wire.quantized_thrust(record.rotors.thrust, t_max)[0]
+                last[i], ticked = record, True
+        if on_tick is not None and ticked:
+            on_tick(_rows_of(last, plant.t), plant)
+        plant.thrust_cmd = command.copy()
+        if rows is not None:
+            rows[k] = plant.truth_rows()
+        plant.step(command.copy())
+    wall = time.perf_counter() - start
+    truth = {name: rows[:, :, i] for i, name in enumerate(COLUMNS)} if rows is not None else None
+    return BatchFlight(seeds, n_steps, wall, stacks[0], plant, truth, stacks)
+
+
+def _rows_of(records: list[TickRecord | None], t: float) -> TickRecord:
+    """One N-vehicle record of the vehicles' newest one-vehicle records (a vehicle without one: NaN, zero, False),
+    at sim time t."""
+    template = next(r for r in records if r is not None)
+
+    def blank(value: Any) -> Any:
+        if isinstance(value, np.ndarray):
+            return np.full_like(value, np.nan) if value.dtype.kind == "f" else np.zeros_like(value)
+        return value
+
+    def join(values: list[Any]) -> Any:
+        first = next((v for v in values if v is not None), None)
+        if first is None:
+            return None
+        if is_dataclass(first):
+            return type(first)(**{f.name: join([None if v is None else getattr(v, f.name) for v in values])
+                                  for f in fields(first)})
+        if isinstance(first, np.ndarray):
+            return np.concatenate([blank(first) if v is None else v for v in values])
+        return t if isinstance(first, float) else first
+
+    filled = [r if r is not None else _map_arrays(template, blank) for r in records]
+    return join(filled)
+
+
+def _map_arrays(record: Any, change: Callable[[Any], Any]) -> Any:
+    """``record`` (a dataclass of dataclasses and arrays) with ``change`` applied to every array."""
+    if is_dataclass(record):
+        return type(record)(**{f.name: _map_arrays(getattr(record, f.name), change) for f in fields(record)})
+    return change(record) if isinstance(record, np.ndarray) else record

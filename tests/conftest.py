@@ -16,6 +16,17 @@ from sitl.plant import load_vehicle
 from tests.support import Flights, MavPeer
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels() -> None:
+    """Compile the loop's and the plant's kernels (qfc.jit) once, in this process, before any test: numba keeps
+    them in __pycache__, where the plant and companion processes the tests start load them. On a fresh checkout
+    the first process compiles them all (about a minute on a slow 2-core machine), which a test waiting 30 s for a
+    companion's hello mistook for a dead companion."""
+    from qfc.sim import simulate
+
+    simulate("hover", duration=0.05)  # the realistic plant and the default companion, diagnosers and supervisor
+
+
 @pytest.fixture(scope="session")
 def params() -> QBall2Params:
     """The QBall2 as configs/vehicle/qball2.toml describes it."""

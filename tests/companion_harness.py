@@ -111,6 +111,12 @@ def fly_harness(scenario: str, duration: float, peer_port: int, tamper: Tamper |
     return HarnessFlight({name: rows[:, i] for i, name in enumerate(COLUMNS)}, companion, sent, unanswered)
 
 
+def deviation(flight, clean) -> float:
+    """Largest distance (m) between the vehicle's true positions in two harness flights."""
+    d = np.column_stack([flight.truth[a] - clean.truth[a] for a in ("x", "y", "z")])
+    return float(np.linalg.norm(d, axis=1).max())
+
+
 def replace_at(steps: set[int], change: Callable[[mavlink2.MAVLink_message], mavlink2.MAVLink_message]) -> Tamper:
     """A tamper that gives the companion ``change(pose)`` instead of the plant's pose at the chosen steps."""
     def tamper(k: int, stamp: int, msg: mavlink2.MAVLink_message) -> list[mavlink2.MAVLink_message]:

@@ -19,7 +19,7 @@ from qfc.pose_gate import PoseGate, PoseGateSettings
 from qfc.procs import Child
 from qfc.wire import mavlink as wire
 from qfc.wire.mavlink import Pose
-from tests.companion_harness import fly_harness, replace_at, set_fields, wire_pose
+from tests.companion_harness import deviation, fly_harness, replace_at, set_fields, wire_pose
 from tests.support import LOOPBACK, REPO, counters, free_udp_port, last_line, run_qfc
 
 SCENARIO = "hover"  # realistic profile: takes off from the floor, hovers at 0.7 m
@@ -31,12 +31,6 @@ BAD_STEP = 1500  # t = 3 s: airborne, climbing to the hover
 def clean_flight():
     """The same flight with nothing tampered: what each tampered one is compared with."""
     return fly_harness(SCENARIO, DURATION, free_udp_port())
-
-
-def deviation(flight, clean) -> float:
-    """Largest distance (m) between the vehicle's true positions in two flights."""
-    d = np.column_stack([flight.truth[a] - clean.truth[a] for a in ("x", "y", "z")])
-    return float(np.linalg.norm(d, axis=1).max())
 
 
 def thrust_fractions(flight) -> np.ndarray:

@@ -22,7 +22,7 @@ from qfc.pose_gate import PoseGate, PoseGateSettings
 from qfc.sim import LockstepPoses, build
 from qfc.wire import mavlink as wire
 from qfc.wire.mavlink import Pose
-from tests.companion_harness import fly_harness, set_fields
+from tests.companion_harness import deviation, fly_harness, set_fields
 from tests.support import free_udp_port
 
 SCENARIO = "hover"  # realistic profile: takes off from the floor, hovers at 0.7 m
@@ -39,11 +39,6 @@ def shifted(steps, metres: float):
 @pytest.fixture(scope="module")
 def clean_flight():
     return fly_harness(SCENARIO, DURATION, free_udp_port())
-
-
-def deviation(flight, clean) -> float:
-    d = np.column_stack([flight.truth[a] - clean.truth[a] for a in ("x", "y", "z")])
-    return float(np.linalg.norm(d, axis=1).max())
 
 
 def test_a_single_frame_outlier_inside_the_motion_bound_is_refused_and_coasted(clean_flight):

@@ -111,6 +111,10 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
                         "fixes go out ahead so that plant and companion compute at once; same flight either way)")
     p.add_argument("--idle-timeout", type=SECONDS, default=30.0,
                    help="give up after this many seconds without a companion (default 30)")
+    p.add_argument("--priority", type=int, choices=range(0, 100), metavar="0-99", default=0,
+                   help="SCHED_FIFO priority of the plant's stepping thread (default 0 = normal scheduling); "
+                        "refused with a note without CAP_SYS_NICE")
+    p.add_argument("--cpu", type=int, default=-1, help="pin the plant to this CPU (default -1 = any)")
     _add_key(p)
     add_telemetry_options(p, "plant")
 
@@ -308,6 +312,12 @@ def cmd_sitl(args) -> int:
     from qfc.telemetry.options import attach_plant_telemetry, close_all
 
     closers = attach_plant_telemetry(args, server)
+    if args.priority or args.cpu >= 0:  # after the telemetry threads: only the stepping thread is real-time
+        from qfc.realtime import LoopRuntime, LoopSettings
+
+        runtime = LoopRuntime(LoopSettings(gc="python", priority=args.priority, cpu=args.cpu))
+        runtime.enter()
+        print(f"[sitl] scheduling: {'; '.join(runtime.notes)}", flush=True)
     try:
         return server.run()
     finally:

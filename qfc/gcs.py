@@ -25,8 +25,12 @@ With a signing key (the companion's, qfc.wire.signing) everything it sends is si
 frames: an unsigned ground station gets nothing back and cannot land the vehicle (the fixed ``targets`` still
 get the signed stream).
 
-Everything is packed and sent on a background thread (qfc.telemetry.queue): the loop's tap only copies a few
-numbers on due ticks.
+The loop's tap only copies a few numbers on due ticks; packing, sending and reading the port happen in
+:meth:`GcsView.service`. With a companion that is called by the loop itself, in the slack after each tick's
+answer (``Companion.services``), at most ``DATAGRAMS_PER_SERVICE`` datagrams a call: no second thread competes
+with the loop for the interpreter's lock (a thread that holds it while the kernel has preempted it delays the
+next tick by milliseconds, whatever the loop's scheduling priority), and a flood on the GCS port costs the loop
+a bounded share of its slack. Without a companion (tests, tools) a background thread calls it every 10 ms.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ from qfc.wire.mavlink import mavlink2
 
 GCS_VIEW_COMPID = mavlink2.MAV_COMP_ID_AUTOPILOT1
 STATUSTEXT_LEN = 50
+DATAGRAMS_PER_SERVICE = 16  # read per GcsView.service call; a ground station sends a few per second
 
 # PX4's custom_mode (px4_custom_mode.h: main mode in bits 16-23, sub mode in bits 24-31) and the base_mode flags
 # PX4 sends with it, for each qfc mode: what MAVProxy (pymavlink's mode_string_v10) and QGroundControl show.
@@ -92,10 +97,16 @@ class GcsView:
         self._detected = False
         self._t_ms = 0
         self._next_second = 0.0
-        self.queue = BackgroundQueue(self._send, queue_length, poll_s=0.01, name="qfc-gcs", on_wake=self._timers)
+        self.queue = BackgroundQueue(self._send, queue_length, poll_s=0.01, name="qfc-gcs", on_wake=self._timers,
+                                     threaded=companion is None)
         if companion is not None:
             companion.taps.append(self)
             companion.message_taps.append(self.on_plant_message)
+            companion.services.append(self.service)
+
+    def service(self) -> None:
+        """Send what the taps queued, read the port (commands, new clients), the 1 Hz messages when due."""
+        self.queue.service()
 
     # ------------------------------------------------------------------ loop thread
     def __call__(self, record) -> None:
@@ -133,7 +144,7 @@ class GcsView:
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             self.queue.put(("text", int(msg.severity), "plant: " + text.rstrip("\x00")))
 
-    # ------------------------------------------------------------------ worker thread
+    # ------------------------------------------------------------------ service (the loop's slack, or a thread)
     def _destinations(self) -> list[tuple[str, int]]:
         return [*self.targets, *(a for a in self.clients if a not in self.targets)]
 
@@ -161,7 +172,7 @@ class GcsView:
             self._emit(mavlink2.MAVLink_local_position_ned_message(self._t_ms, *map(float, p), *map(float, v)))
 
     def _timers(self) -> None:
-        for msg, addr in self.endpoint.poll(0.0):
+        for msg, addr in self.endpoint.poll(0.0, limit=DATAGRAMS_PER_SERVICE):
             self.clients[addr] = time.monotonic()
             if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
                 self._command(msg, addr)
@@ -210,7 +221,8 @@ class GcsView:
 
     def close(self) -> None:
         if self.companion is not None:
-            for taps, fn in ((self.companion.taps, self), (self.companion.message_taps, self.on_plant_message)):
+            for taps, fn in ((self.companion.taps, self), (self.companion.message_taps, self.on_plant_message),
+                             (self.companion.services, self.service)):
                 if fn in taps:
                     taps.remove(fn)
         self.queue.close()

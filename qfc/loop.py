@@ -354,6 +354,9 @@ class Reacquisition:
         return t - self.t0 >= self.duration
 
 
+SERVICE_PERIOD = 0.01  # s: the longest the loop waits for a pose before it runs its services (Companion.services)
+
+
 class LoopStats:
     """Loop health: latency from pose received to thrust sent, and missed deadlines."""
 
@@ -420,6 +423,9 @@ class Companion:
         self.taps: list[Callable[[TickRecord], None]] = []
         # Callables that get every other message the plant sends (STATUSTEXT, HEARTBEAT...); must not block.
         self.message_taps: list[Callable[[mavlink2.MAVLink_message], None]] = []
+        # Work the loop does itself in its slack, after each tick's answer and at least every SERVICE_PERIOD s
+        # (the GCS view: qfc.gcs); each call must be short and bounded.
+        self.services: list[Callable[[], None]] = []
         self.last_time_usec: int | None = None
         self.last_sent: float | None = None
         self.recent_answers: dict[int, mavlink2.MAVLink_message] = {}  # by pose time, for a plant's resend
@@ -703,6 +709,8 @@ class Companion:
                             break
                 if poses:
                     self.runtime.between_ticks()
+                for service in self.services:
+                    service()
                 now = time.perf_counter()
                 if not self.lockstep:
                     self.failsafe_tick(now)
@@ -766,17 +774,19 @@ class Companion:
             print(f"[fly] could not write the stage times to {path}: {exc.strerror or exc}", flush=True)
 
     def _poll_timeout(self) -> float:
-        """How long the loop may wait for datagrams: until the next failsafe tick is due in real time."""
+        """How long the loop may wait for datagrams: until the next failsafe tick is due in real time, and at
+        most SERVICE_PERIOD while it has services."""
+        idle = SERVICE_PERIOD if self.services else 0.5
         if not self.armed:
-            return 0.05
+            return min(0.05, idle)
         last = self.gate.last
         if self.lockstep or last is None:
-            return 0.5
+            return idle
         if self.failsafe.active:
             due = self._last_hold_tick + self.stack.dt_nominal
         else:
             due = last.received + self.failsafe.s.hold_after
-        return min(0.5, max(0.0, due - time.perf_counter()))
+        return min(idle, max(0.0, due - time.perf_counter()))
 
     def _from_plant(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> bool:
         """The message comes from the plant: its system and component id, from the plant's port."""

@@ -49,8 +49,10 @@ class TruthLog:
 
 
 def read_truth(path: str | Path) -> dict[str, np.ndarray]:
-    """Columns of a truth log by name."""
-    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    """Columns of a truth log by name (empty columns for a flight that never started: a header only)."""
     with Path(path).open() as f:
         names = f.readline().strip().split(",")
+        if not f.readline():
+            return {name: np.empty(0) for name in names}
+    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
     return {name: data[:, i] for i, name in enumerate(names)}

@@ -171,3 +171,45 @@ def test_the_gcs_views_nominal_flight_is_not_read_as_acro(client_factory):
         assert {mavutil.mode_string_v10(m) for m in beats} == {"OFFBOARD"}  # disarmed, then nominal
     finally:
         view.close()
+
+
+def test_with_a_companion_the_view_is_serviced_by_the_loop_and_a_flood_costs_it_a_bounded_slice(client_factory):
+    """Issue 10 (missed deadlines under a GCS-port flood): with a companion the GCS view runs no thread of its
+    own (a thread holding the interpreter's lock while preempted delayed the loop's ticks by milliseconds under
+    load, whatever the loop's priority); the loop calls its service in the slack, and one call reads at most
+    DATAGRAMS_PER_SERVICE datagrams, so a flood on the GCS port cannot take a whole period from the loop."""
+    import threading
+
+    from qfc.gcs import DATAGRAMS_PER_SERVICE
+    from qfc.loop import Companion
+
+    records = []
+    _, stack = simulate("hover", duration=0.1, on_tick=lambda rec, plant: records.append(rec))
+    companion = Companion(stack, ("127.0.0.1", free_port()), verbose=False)
+    view = GcsView(stack, 0, rate_hz=50.0, companion=companion)
+    junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        assert companion.services == [view.service]
+        assert not [t for t in threading.enumerate() if t.name == "qfc-gcs"]
+        for _ in range(10 * DATAGRAMS_PER_SERVICE):
+            junk.sendto(b"\xfd\x09junk-junk-junk", view.address)
+        time.sleep(0.2)
+        view.service()
+        assert view.endpoint.counters["malformed"] == DATAGRAMS_PER_SERVICE  # the rest waits in the socket
+        for _ in range(20):
+            view.service()
+        assert view.endpoint.counters["malformed"] == 10 * DATAGRAMS_PER_SERVICE
+        gcs = client_factory(view.address[1])
+        deadline = time.monotonic() + 5
+        while not (gcs.of("ATTITUDE") and gcs.of("HEARTBEAT")) and time.monotonic() < deadline:
+            view(records[-1])
+            records[-1] = dataclasses.replace(records[-1], measurement=dataclasses.replace(
+                records[-1].measurement, t=records[-1].measurement.t + 0.02))
+            view.service()
+            gcs.pump(0.05)
+        assert gcs.of("HEARTBEAT") and gcs.of("ATTITUDE")
+    finally:
+        junk.close()
+        view.close()
+        companion.endpoint.close()
+    assert companion.services == []

@@ -11,6 +11,7 @@ import math
 import random
 import socket
 import struct
+import time
 from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -527,7 +528,8 @@ def test_odd_datagrams_get_the_same_outcome(endpoint_pair, signed):
 @pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
 def test_an_endpoint_sends_what_pymavlink_would(signed):
     """The bytes an Endpoint sends (fast path for poses and commands, pymavlink for the rest, timestamps
-    refreshed from the clock) are what pymavlink packs from the same state."""
+    refreshed from the clock, the packet sequence advancing per frame) are what pymavlink's MAVLink.send
+    packs from the same state."""
     key = bytes(range(1, 33)) if signed else None
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind((LOOPBACK, 0))
@@ -536,6 +538,7 @@ def test_an_endpoint_sends_what_pymavlink_would(signed):
     rng = random.Random(8)
     with rx, wire.Endpoint((LOOPBACK, 0), wire.COMPANION_SYSID, wire.COMPANION_COMPID, peer=rx.getsockname(),
                            signing=key, link_id=3) as ep:
+        sent = 0
         for _ in range(300):
             r = rng.random()
             msg = random_pose(rng) if r < 0.4 else random_command(rng) if r < 0.8 else random_other(rng)
@@ -546,3 +549,36 @@ def test_an_endpoint_sends_what_pymavlink_would(signed):
             if signed:  # the timestamp Endpoint.send chose from the clock
                 ref.signing.timestamp = int.from_bytes(frame[-12:-6], "little")
             assert msg.pack(ref) == frame
+            assert frame[4] == sent % 256  # one sequence number per frame sent, as pymavlink's MAVLink.send
+            ref.seq = (ref.seq + 1) % 256
+            sent += 1
+        assert sent > 256  # the sequence wrapped past 255
+
+
+def test_a_datagram_is_one_frame_or_it_is_refused_before_pymavlinks_parser():
+    """Issue 10 (a flood of junk must not take the loop's period): pymavlink's parser retries at every magic
+    byte, so 2 KiB of junk from the peer's address cost it ~1 ms; a datagram that is not exactly one MAVLink
+    frame by its header is refused (malformed) before that parser runs. Frames themselves still pass, v1 and v2,
+    signed or not, also when the fast path does not know them."""
+    heartbeat = mavlink2.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3)
+    v2 = sender(1, 1, None, 0)
+    frame = heartbeat.pack(v2)
+    assert wire.one_frame(frame) and wire.one_frame(heartbeat.pack(sender(1, 1, bytes(range(32)), 0)))
+    v1 = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    v1.WIRE_PROTOCOL_VERSION = "1.0"
+    assert wire.one_frame(heartbeat.pack(v1))
+    assert not wire.one_frame(frame + frame)  # two frames in one datagram
+    assert not wire.one_frame(frame[:-1]) and not wire.one_frame(frame + b"\x00")
+    assert not wire.one_frame(bytes([0xFD if i % 20 == 0 else 0x09 for i in range(2000)]))
+    with wire.Endpoint((LOOPBACK, 0), 1, 1) as rx:
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            junk = bytes([0xFD if i % 20 == 0 else 0x09 for i in range(2000)])
+            for data in (frame, frame + frame, junk):
+                tx.sendto(data, rx.address)
+            time.sleep(0.2)
+            got = rx.poll(0.0)
+        finally:
+            tx.close()
+        assert [m.get_type() for m, _ in got] == ["HEARTBEAT"]
+        assert rx.counters["malformed"] == 2

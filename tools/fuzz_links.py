@@ -607,6 +607,7 @@ class FlightOptions:
     attack_end_margin: float = 1.0  # the attack stops this long (sim s) before the end
     spoof_source: bool = True
     echo: bool = False
+    priority: int = 0  # SCHED_FIFO priority of both processes (qfc sitl/fly --priority); 0: normal scheduling
 
 
 def fly(opts: FlightOptions, key: Path | None, family: str | None, count: int, tag: str) -> FlightResult:
@@ -617,6 +618,8 @@ def fly(opts: FlightOptions, key: Path | None, family: str | None, count: int, t
     if opts.realtime:
         common.append("--realtime")
     common += ["--key", str(key)] if key is not None else ["--no-key"]
+    if opts.priority:
+        common += ["--priority", str(opts.priority)]
     pose_port, gcs_port = _free_port(), _free_port()
     cases = plan(family, count, opts.seed) if family is not None else {}
     plant = fly_child = None
@@ -626,7 +629,7 @@ def fly(opts: FlightOptions, key: Path | None, family: str | None, count: int, t
     drops: dict[int, int] = {}
     started = time.monotonic()
     try:
-        plant, plant_port = start_plant([*common, "--seed", str(opts.seed), "--log", str(log), "--idle-timeout", "10"],
+        plant, plant_port = start_plant([*common, "--seed", str(opts.seed), "--log", str(log), "--idle-timeout", "120"],
                                         echo=opts.echo)
         ports = Ports(plant_port, pose_port, gcs_port)
         base = dict(udp_drops([plant_port, pose_port, gcs_port]))
@@ -764,7 +767,7 @@ def rows_of(result: FlightResult, clean: FlightResult, t_max: float, realtime: b
     """The table rows of one attacked flight against its undisturbed twin."""
     mode = "signed" if result.signed else "unsigned"
     crash = "none" if (result.plant_rc, result.fly_rc) == (0, 0) else f"plant={result.plant_rc} fly={result.fly_rc}"
-    if result.truth:
+    if result.truth and len(result.truth["t"]) and clean.truth and len(clean.truth["t"]):
         nonfinite, out = thrust_check(result.truth, t_max)
         thrust = "ok" if nonfinite == out == 0 else f"nan={nonfinite} out={out}"
         lo = max(result.attack_window[0], 1.0) if math.isfinite(result.attack_window[0]) else 1.0
@@ -822,9 +825,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--no-spoof-source", action="store_true", help="never use raw sockets (own source addresses)")
     ap.add_argument("--out", type=Path, help="folder for truth logs and outputs (default: a temporary one)")
     ap.add_argument("--echo", action="store_true", help="show the processes' output")
+    ap.add_argument("--clean-flights", type=int, default=1, metavar="K",
+                    help="undisturbed flights per mode (default 1; in real time a few give the spread of the missed "
+                         "deadlines the attacked flights are compared with)")
+    ap.add_argument("--priority", type=int, default=0, choices=range(0, 100), metavar="0-99",
+                    help="SCHED_FIFO priority of the plant and the companion (real time: the attacker and anything "
+                         "else on the machine then cannot delay their ticks; default 0, normal scheduling)")
     args = ap.parse_args(argv)
-    if args.count < 1 or not (args.duration > 4):
-        ap.error("--count must be >= 1 and --duration > 4")
+    if args.count < 1 or not (args.duration > 4) or args.clean_flights < 1:
+        ap.error("--count and --clean-flights must be >= 1 and --duration > 4")
     t_max = load_vehicle("qball2").T_max
     per_family = math.ceil(args.count / len(args.families))
     with tempfile.TemporaryDirectory(prefix="qfc-fuzz-") as tmp:
@@ -834,18 +843,26 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not key.exists():
             link_signing.write_key(key)
         opts = FlightOptions(folder, args.duration, args.realtime, args.seed, spoof_source=not args.no_spoof_source,
-                             echo=args.echo)
+                             echo=args.echo, priority=args.priority)
         print(f"[fuzz] {'real time' if args.realtime else 'lockstep'} hover {args.duration:g} s, seed {args.seed}, "
+              f"{f'SCHED_FIFO {args.priority}, ' if args.priority else ''}"
               f"{per_family} datagrams per port per family ({per_family * len(args.families)} per port per mode), "
               f"raw sockets: {'yes' if RawSender.available() and opts.spoof_source else 'no'}, capture: "
               f"{'yes' if Sniffer.available() else 'no'}; load {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores",
               flush=True)
         rows: list[Row] = []
+        clean_missed: dict[str, list[int | None]] = {}
         for mode in args.modes:
             k = key if mode == "signed" else None
             clean = fly(opts, k, None, 0, f"{mode}-clean")
             print(f"[fuzz] {mode} undisturbed: rc {clean.plant_rc}/{clean.fly_rc}, {clean.wall:.1f} s wall, "
                   f"missed_deadlines={clean.missed_deadlines()}", flush=True)
+            clean_missed[mode] = [clean.missed_deadlines()]
+            for j in range(1, args.clean_flights):  # the spread of an undisturbed real-time flight's misses
+                again = fly(opts, k, None, 0, f"{mode}-clean{j}")
+                clean_missed[mode].append(again.missed_deadlines())
+                print(f"[fuzz] {mode} undisturbed #{j + 1}: rc {again.plant_rc}/{again.fly_rc}, "
+                      f"missed_deadlines={again.missed_deadlines()}", flush=True)
             for family in args.families:
                 result = fly(opts, k, family, per_family, f"{mode}-{family}")
                 new = rows_of(result, clean, t_max, args.realtime)
@@ -869,6 +886,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                   f"undisturbed one; crashes in {sum(1 for r in flights.values() if r.crash != 'none')}; bad thrust "
                   f"in {sum(1 for r in flights.values() if r.thrust_bad != 'ok')}; tracking ratio max "
                   f"{max(ratios, default=math.nan):.3f}", flush=True)
+            attacked = [r.missed.split(" vs ")[0] for r in flights.values()]
+            print(f"[fuzz] {mode}: missed deadlines, undisturbed flights {clean_missed[mode]}, attacked flights "
+                  f"{attacked}", flush=True)
         bad = [r for r in rows if r.mode == "signed" and (r.crash != "none" or r.thrust_bad != "ok"
                                                            or not r.changed.startswith(("0", "n/a"))
                                                            or not r.ratio <= 2.0)]

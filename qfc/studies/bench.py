@@ -63,7 +63,8 @@ def add_bench_parser(sub) -> None:
     q.add_argument("--telemetry", action="store_true",
                    help="the companion publishes its telemetry (zenoh peer on a free loopback port)")
     q.add_argument("--priority", type=int, choices=range(0, 100), metavar="0-99",
-                   help="qfc fly --priority (SCHED_FIFO; default: the config's)")
+                   help="qfc fly --priority and qfc sitl --priority (SCHED_FIFO; default: the config's, normal "
+                        "scheduling for the plant)")
     q.add_argument("--cpu", type=int, help="qfc fly --cpu (default: the config's)")
     q.add_argument("--keep", type=Path, metavar="DIR", help="keep the stage times, logs and truth in DIR")
     q = bsub.add_parser("lockstep", help="steps/s and CPU per step of a two-process lockstep flight",
@@ -129,8 +130,10 @@ def run_loop_bench(args) -> int:
     fly = [*common, "--stage-times", str(times)]
     if args.config:
         fly += ["--config", args.config]
-    if args.priority is not None:
+    plant = list(common)
+    if args.priority is not None:  # the plant stands in for the rig's motion capture: it gets the same class
         fly += ["--priority", str(args.priority)]
+        plant += ["--priority", str(args.priority)]
     if args.cpu is not None:
         fly += ["--cpu", str(args.cpu)]
     if args.telemetry:
@@ -138,7 +141,7 @@ def run_loop_bench(args) -> int:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     what = f"{scn.name}, real time, {args.duration:g} s, telemetry {'on' if args.telemetry else 'off'}"
     print(f"[bench] loop: {what}; load {load:.2f} on {os.cpu_count()} cores", flush=True)
-    plant, companion, wall = fly_pair(common, fly, out / "truth.csv", echo=False,
+    plant, companion, wall = fly_pair(plant, fly, out / "truth.csv", echo=False,
                                       timeout=args.duration + 120.0)
     if plant.proc.returncode != 0 or companion.proc.returncode != 0 or not times.exists():
         print(f"[bench] the flight failed: plant exited {plant.proc.returncode}, companion "

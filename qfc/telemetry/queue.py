@@ -4,6 +4,10 @@
 append or a swap, never while the sink runs). When the queue is full the oldest item is dropped and counted.
 The worker wakes every ``poll_s`` seconds (and calls ``on_wake``), takes everything queued and hands it to
 ``sink`` as one batch; an exception in the sink is counted and printed once, never raised into the loop.
+
+With ``threaded=False`` there is no worker: the owner calls :meth:`service` (one wake-up's work) where it has
+time, e.g. the control loop in the slack after a tick's answer (qfc.gcs: no second thread then competes with the
+loop for the interpreter's lock).
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ from typing import Any
 
 class BackgroundQueue:
     def __init__(self, sink: Callable[[list[Any]], None], maxlen: int = 4096, poll_s: float = 0.002,
-                 name: str = "qfc-telemetry", on_wake: Callable[[], None] | None = None):
+                 name: str = "qfc-telemetry", on_wake: Callable[[], None] | None = None, threaded: bool = True):
         if maxlen < 1:
             raise ValueError("maxlen must be >= 1")
         self.sink = sink
@@ -31,8 +35,11 @@ class BackgroundQueue:
         self.dropped = 0  # oldest items pushed out of a full queue
         self.handled = 0  # items given to the sink
         self.sink_errors = 0
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
+        self.name = name
+        self._thread: threading.Thread | None = None
+        if threaded:
+            self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+            self._thread.start()
 
     def put(self, item: Any) -> None:
         """Never blocks (beyond a short uncontended lock): drops the oldest item when full."""
@@ -60,28 +67,33 @@ class BackgroundQueue:
         except Exception as exc:  # the loop must never see a telemetry failure
             self.sink_errors += 1
             if self.sink_errors == 1:
-                print(f"[telemetry] {self._thread.name}: sink failed: {exc!r}", file=sys.stderr, flush=True)
+                print(f"[telemetry] {self.name}: sink failed: {exc!r}", file=sys.stderr, flush=True)
         self.handled += len(batch)
+
+    def service(self) -> bool:
+        """One wake-up: hand everything queued to the sink, then call ``on_wake``; True if there was a batch."""
+        batch = self._take()
+        if batch:
+            self._deliver(batch)
+        if self.on_wake is not None:
+            try:
+                self.on_wake()
+            except Exception as exc:
+                self.sink_errors += 1
+                if self.sink_errors == 1:
+                    print(f"[telemetry] {self.name}: {exc!r}", file=sys.stderr, flush=True)
+        return bool(batch)
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            batch = self._take()
-            if batch:
-                self._deliver(batch)
-            if self.on_wake is not None:
-                try:
-                    self.on_wake()
-                except Exception as exc:
-                    self.sink_errors += 1
-                    if self.sink_errors == 1:
-                        print(f"[telemetry] {self._thread.name}: {exc!r}", file=sys.stderr, flush=True)
-            if not batch:
+            if not self.service():
                 self._stop.wait(self.poll_s)
 
     def close(self, timeout: float = 2.0) -> None:
         """Stop the worker after it has delivered what is queued."""
         self._stop.set()
-        self._thread.join(timeout)
+        if self._thread is not None:
+            self._thread.join(timeout)
         batch = self._take()
         if batch:
             self._deliver(batch)

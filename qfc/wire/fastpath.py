@@ -20,11 +20,12 @@ SHA-256(secret key + header + payload + CRC + link id + timestamp).
 
 The packer keeps the pymavlink ``MAVLink`` object it packs for in step exactly as ``msg.pack(mav)`` would: it
 reads ``seq``, ``srcSystem``, ``srcComponent`` and ``signing`` at every call, leaves ``seq`` as it is (pymavlink
-advances it only in ``MAVLink.send``, which qfc does not use) and adds 1 to ``signing.timestamp`` per signed
-frame, so frames packed here and by pymavlink interleave on one object. It does not write pymavlink's
-per-message cache (``_msgbuf``, ``_header``, ``_crc``, ``_payload``) into the message object it packs; nothing in
-qfc reads that cache on a message it sent. The parser builds the real pymavlink message class with the
-attributes pymavlink's ``decode`` sets, so the rest of qfc cannot tell the two apart.
+advances it only in ``MAVLink.send``; qfc's Endpoint.send advances it after each frame it sent) and adds 1 to
+``signing.timestamp`` per signed frame, so frames packed here and by pymavlink interleave on one object. It
+does not write pymavlink's per-message cache (``_msgbuf``, ``_header``, ``_crc``, ``_payload``) into the
+message object it packs; nothing in qfc reads that cache on a message it sent. The parser builds the real
+pymavlink message class with the attributes pymavlink's ``decode`` sets, so the rest of qfc cannot tell the two
+apart.
 """
 
 from __future__ import annotations

@@ -56,6 +56,22 @@ NO_POSE_USEC = 2**64 - 1
 FLIGHT_OVER_STATUS = mavlink2.MAV_STATE_POWEROFF
 
 MAX_DATAGRAM = 2048
+
+
+def one_frame(data: bytes) -> bool:
+    """``data`` is exactly one MAVLink frame by its header: a v2 frame (magic 0xFD: 10 header bytes, the payload,
+    the CRC, 13 signature bytes if the signed flag is set) or a v1 frame (0xFE: 6 + payload + 2). qfc sends one
+    frame per datagram, as MAVProxy, QGroundControl and PX4 do; anything else is refused before pymavlink's parser
+    sees it (that parser retries at every magic byte of a junk datagram: up to ~1 ms for 2 KiB of it, a cheap way
+    to take a loop's period)."""
+    if len(data) < 8:
+        return False
+    if data[0] == 0xFD:
+        return len(data) == 12 + data[1] + (13 if data[2] & 0x01 else 0)
+    if data[0] == 0xFE:
+        return len(data) == 8 + data[1]
+    return False
+
 # Bytes of kernel receive buffer asked for each endpoint (the kernel caps it at net.core.rmem_max): a flood of
 # large junk datagrams then costs the real poses behind it nothing while the loop is busy for a few ms.
 RECEIVE_BUFFER = 4 * 1024 * 1024
@@ -281,12 +297,17 @@ class Endpoint:
         except (OSError, OverflowError, struct.error):  # no route; a value a MAVLink field cannot hold
             self.counters["send_failed"] += 1
             return False
+        # The packet sequence advances per frame sent, as pymavlink's MAVLink.send does: a ground station counts
+        # gaps in it as link loss (MAVProxy's "link 1 ... lost" figure).
+        self._packer.seq = (self._packer.seq + 1) % 256
         return True
 
     def _parse(self, data: bytes) -> list[mavlink2.MAVLink_message]:
         fast = fastpath.decode_frame(data, self._parser)  # one good pose or command frame; else pymavlink's parse
         if fast is not None:
             return [fast]
+        if not one_frame(data):
+            return []
         p = self._parser
         p.buf = bytearray()
         p.buf_index = 0
@@ -301,14 +322,18 @@ class Endpoint:
             return []
         return good
 
-    def poll(self, timeout: float = 0.0) -> list[tuple[mavlink2.MAVLink_message, tuple[str, int]]]:
-        """Wait up to ``timeout`` s for datagrams, then drain the socket; returns accepted messages."""
+    def poll(self, timeout: float = 0.0,
+             limit: int | None = None) -> list[tuple[mavlink2.MAVLink_message, tuple[str, int]]]:
+        """Wait up to ``timeout`` s for datagrams, then drain the socket (at most ``limit`` datagrams: the rest
+        wait in the socket for the next call); returns accepted messages."""
         out: list[tuple[mavlink2.MAVLink_message, tuple[str, int]]] = []
         if timeout > 0:
             ready, _, _ = select.select([self.sock], [], [], timeout)
             if not ready:
                 return out
-        while True:
+        budget = -1 if limit is None else limit
+        while budget != 0:
+            budget -= 1
             try:
                 data, addr = self.sock.recvfrom(MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):

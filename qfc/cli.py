@@ -9,6 +9,7 @@
     qfc modules  list the module names a config can choose
     qfc calibrate  fault-free flights -> the fault diagnoser's disturbance bounds (41), D (40)
     qfc report fd  fault diagnosis scored against the truth over seeded flights, Figs 13-18
+    qfc campaign   a sweep of seeded batch flights (local processes or a Dask cluster) -> one row per flight
     qfc monitor  live dashboard of a vehicle's zenoh telemetry
     qfc record   record the telemetry into an MCAP file;  qfc plot  PNG figures from a recording
     qfc router   a zenoh router for ground stations on other machines
@@ -221,6 +222,21 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     q.add_argument("--jobs", type=COUNT, default=1, help="flights in parallel (default 1)")
     q.add_argument("--out", type=Path, help="folder for the PNG figures (default runs/fd-<scenario>-<time>)")
     q.add_argument("--no-plots", action="store_true", help="print the tables only")
+    p = sub.add_parser("campaign", help="a sweep of seeded batch flights -> one results row per flight",
+                       description=(
+        "Fly a campaign spec (configs/campaigns/, docs/campaigns.md): the Cartesian product of its sweep axes "
+        "(vehicle draws, rotor faults, disturbance scales, gains) and its seeds, as batch flights of up to "
+        "--batch vehicles on every core (or a Dask cluster), scored on the fly: RMS per axis, peak error, "
+        "detection/isolation times, false alarms, the supervisor's outcome. Writes one row per flight (CSV) "
+        "and prints a summary."))
+    p.add_argument("spec", metavar="SPEC", help="campaign spec: a TOML file, or a name under configs/campaigns/")
+    p.add_argument("--jobs", type=COUNT, help="local processes (default: every core)")
+    p.add_argument("--batch", type=COUNT,
+                   help="vehicles per batch flight (default: the spec's); the rows depend on it to the last bits")
+    p.add_argument("--cluster", metavar="tcp://HOST:PORT",
+                   help="run the batch flights on this Dask distributed scheduler (the `cluster` extra)")
+    p.add_argument("--out", type=Path, help="results table, .csv (default runs/campaign-<name>-<time>.csv)")
+    p.add_argument("--limit", type=COUNT, help="fly only the first N flights of the campaign")
     if light:
         for name, text in HEAVY_VERBS.items():
             if name != "report":
@@ -440,6 +456,18 @@ def cmd_report(args) -> int:
     raise SystemExit(f"qfc report: unknown report {args.report!r}")
 
 
+def cmd_campaign(args) -> int:
+    if args.cluster is not None:
+        scheme, sep, rest = args.cluster.rpartition("://")
+        host, _, port = rest.rpartition(":")
+        if (sep and scheme not in ("tcp", "tls")) or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+            raise OptionError("--cluster", f"expected tcp://HOST:PORT (a Dask scheduler), got {args.cluster!r}")
+    from qfc.studies.campaign import run_cli
+
+    cluster = None if args.cluster is None else (args.cluster if "://" in args.cluster else f"tcp://{args.cluster}")
+    return run_cli(args.spec, args.jobs, args.batch, cluster, args.out, args.limit)
+
+
 def cmd_synth(args) -> int:
     from qfc.controllers.aem_synthesis import run_synth
 
@@ -466,7 +494,7 @@ def main(argv: list[str] | None = None) -> int:
     ground = getattr(args, "ground_handler", None)  # monitor, record, plot, router: qfc/telemetry/options.py
     handler = ground or {"sitl": cmd_sitl, "fly": cmd_fly, "demo": cmd_demo, "inject": cmd_inject, "land": cmd_land,
                "keygen": cmd_keygen, "modules": cmd_modules, "calibrate": cmd_calibrate, "report": cmd_report,
-               "synth": cmd_synth, "bench": cmd_bench}[args.verb]
+               "campaign": cmd_campaign, "synth": cmd_synth, "bench": cmd_bench}[args.verb]
     try:
         return handler(args)
     except ConfigError as exc:

@@ -76,7 +76,7 @@ HEAVY_VERBS = {"report": "evaluation reports (sub-commands)", "synth": "synthesi
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """The whole command line; with ``argv`` given and naming a verb other than HEAVY_VERBS those verbs get a
     placeholder (their help line only)."""
-    from qfc.telemetry.options import add_ground_verbs, add_telemetry_options
+    from qfc.ground.options import add_ground_verbs, add_telemetry_options
 
     verb = next((a for a in argv if not a.startswith("-")), None) if argv is not None else None
     light = verb is not None and verb not in HEAVY_VERBS
@@ -325,7 +325,7 @@ def cmd_sitl(args) -> int:
         raise OptionError("--log" if args.log else "--log (default runs/)",
                           f"cannot write {log}: {exc.strerror or exc}") from None
     warn_if_unsigned("sitl", key)
-    from qfc.telemetry.options import attach_plant_telemetry, close_all
+    from qfc.ground.options import attach_plant_telemetry, close_all
 
     closers = attach_plant_telemetry(args, server)
     if args.priority or args.cpu >= 0:  # after the telemetry threads: only the stepping thread is real-time
@@ -340,30 +340,8 @@ def cmd_sitl(args) -> int:
         close_all(closers)
 
 
-def build_stack(scenario: str | None, config: str | None, trajectory: str | None):
-    from qfc.loop import FlightStack, companion_config
-    from qfc.scenario import load_scenario
-    from sitl.plant import load_vehicle
-
-    overrides: dict = {}
-    name = config or "default"
-    duration = None
-    if scenario:
-        scn = load_scenario(scenario)
-        overrides = scn.companion_overrides
-        name = config or scn.companion
-        duration = scn.duration
-    if trajectory:
-        overrides = {**overrides, "trajectory": {"type": trajectory}}
-    cfg, source = companion_config(name, overrides)
-    if scenario:  # a bad key may come from either file: name both, as plant_config does
-        source = f"{source} + {scn.source}"
-    vehicle = load_vehicle(cfg.get("vehicle", {}).get("name", "qball2"))
-    return FlightStack(cfg, source, vehicle), duration
-
-
 def cmd_fly(args) -> int:
-    from qfc.loop import Companion
+    from qfc.loop import Companion, build_stack
     from qfc.wire.mavlink import BindError
 
     stack, duration = build_stack(args.scenario, args.config, args.trajectory)
@@ -380,7 +358,7 @@ def cmd_fly(args) -> int:
                               stage_times=args.stage_times)
     except BindError as exc:
         raise bind_error_option(exc, "--port") from None
-    from qfc.telemetry.options import attach_companion_telemetry, close_all
+    from qfc.ground.options import attach_companion_telemetry, close_all
 
     try:
         closers = attach_companion_telemetry(args, stack, companion)  # the GCS view takes the companion's key
@@ -491,7 +469,7 @@ def cmd_modules(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser(argv).parse_args(argv)
-    ground = getattr(args, "ground_handler", None)  # monitor, record, plot, router: qfc/telemetry/options.py
+    ground = getattr(args, "ground_handler", None)  # monitor, record, plot, router: qfc/ground/options.py
     handler = ground or {"sitl": cmd_sitl, "fly": cmd_fly, "demo": cmd_demo, "inject": cmd_inject, "land": cmd_land,
                "keygen": cmd_keygen, "modules": cmd_modules, "calibrate": cmd_calibrate, "report": cmd_report,
                "campaign": cmd_campaign, "synth": cmd_synth, "bench": cmd_bench}[args.verb]

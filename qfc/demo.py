@@ -22,7 +22,7 @@ KEY_FILE = "mavlink.key"  # the demo's signing key, in its output folder
 
 def run_demo(scenario: str, realtime: bool = False, duration: float | None = None, seed: int | None = None,
              out: Path | None = None) -> int:
-    from qfc.cli import build_stack
+    from qfc.loop import build_stack
 
     scn = load_scenario(scenario)
     out = out or Path("runs") / f"demo-{time.strftime('%Y%m%d-%H%M%S')}"

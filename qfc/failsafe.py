@@ -22,7 +22,7 @@ fault picture of before the loss
 coasted estimate to the measured pose (3.5 deg of attitude after 0.5 s) as a fault, and a healthy vehicle was
 given a failed rotor and crashed. Every transition has a reason in ``events`` (t, mode, reason), which the
 companion prints (``[fly t=...] mode failsafe_hold: ...``) and telemetry's ``mode`` key carries
-(qfc.telemetry.mode). The plant's ESC timeout (configs/sitl/, ``command_timeout``) stays the last line.
+(qfc.ground.mode). The plant's ESC timeout (configs/sitl/, ``command_timeout``) stays the last line.
 Settings: the ``[failsafe]`` table of the companion config.
 """
 

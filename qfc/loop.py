@@ -37,10 +37,11 @@ from qfc.messages import (
     SupervisorDecision,
     Wrench,
 )
-from qfc.model import QBall2Params, mixer_matrix
+from qfc.model import QBall2Params, load_vehicle, mixer_matrix
 from qfc.observers.reacquire import REACQUIRE_WINDOW
 from qfc.pose_gate import HeldPose, PoseGate, Prediction, predict
 from qfc.realtime import LoopRuntime, LoopSettings
+from qfc.scenario import load_scenario
 from qfc.supervisor.landing import trajectory_centre
 from qfc.timing import LatencyRecord, StageTimes
 from qfc.wire import mavlink as wire
@@ -80,6 +81,27 @@ def companion_config(
 ) -> tuple[dict[str, Any], str]:
     path = resolve(name, "companion")
     return merge(load_toml(path), overrides or {}), str(path)
+
+
+def build_stack(scenario: str | None, config: str | None, trajectory: str | None) -> tuple[FlightStack, float | None]:
+    """The companion a flight flies (one vehicle): the config named (else the scenario's, else default) with the
+    scenario's companion overrides and ``trajectory`` as its trajectory type, on the vehicle file its [vehicle]
+    names; and the scenario's duration (None without a scenario)."""
+    overrides: dict = {}
+    name = config or "default"
+    duration = None
+    if scenario:
+        scn = load_scenario(scenario)
+        overrides = scn.companion_overrides
+        name = config or scn.companion
+        duration = scn.duration
+    if trajectory:
+        overrides = {**overrides, "trajectory": {"type": trajectory}}
+    cfg, source = companion_config(name, overrides)
+    if scenario:  # a bad key may come from either file: name both, as plant_config does
+        source = f"{source} + {scn.source}"
+    vehicle = load_vehicle(cfg.get("vehicle", {}).get("name", "qball2"))
+    return FlightStack(cfg, source, vehicle), duration
 
 
 def picture_quiet(diagnosis: Diagnosis | None, fast: FaultEstimate | None) -> bool:
@@ -424,7 +446,7 @@ class Companion:
         # Callables that get every other message the plant sends (STATUSTEXT, HEARTBEAT...); must not block.
         self.message_taps: list[Callable[[mavlink2.MAVLink_message], None]] = []
         # Work the loop does itself in its slack, after each tick's answer and at least every SERVICE_PERIOD s
-        # (the GCS view: qfc.gcs); each call must be short and bounded.
+        # (the GCS view: qfc.ground.gcs); each call must be short and bounded.
         self.services: list[Callable[[], None]] = []
         self.last_time_usec: int | None = None
         self.last_sent: float | None = None

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -87,6 +88,23 @@ class QBall2Params:
     def hover_thrust(self) -> float:
         """Per-rotor thrust that holds the vehicle at rest."""
         return self.mass * self.g / 4.0
+
+
+def load_vehicle(name: str | Path = "qball2", seen: tuple[str, ...] = ()) -> QBall2Params:
+    """A vehicle file (configs/vehicle/NAME.toml); ``base = "NAME"`` in its [vehicle] table starts from another
+    vehicle file and states only what differs. The companion's nominal model and the plant's vehicle both come
+    from here (the plant: sitl.plant)."""
+    from qfc.config import ConfigError, load_toml, resolve
+
+    path = resolve(name, "vehicle")
+    table = dict(load_toml(path).get("vehicle", {}))
+    base = table.pop("base", None)
+    if base is not None:
+        if not isinstance(base, str) or str(path) in seen:
+            raise ConfigError(f"{path} [vehicle] base: must name another vehicle file, without cycles")
+        params = load_vehicle(base, seen + (str(path),))
+        table = {**{k: getattr(params, k) for k in params.__dataclass_fields__}, **table}
+    return QBall2Params.from_table(table, f"{path} [vehicle]")
 
 
 def mixer_matrix(p: QBall2Params) -> np.ndarray:

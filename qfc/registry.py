@@ -1,8 +1,9 @@
 """Modules by name: configs say ``type = "ftsmo"`` and the loop asks the registry to build it.
 
 A module registers itself with ``@register(kind, name)`` and provides
-``from_config(section, params, n_vehicles, dt)``. Later observers, diagnosers, supervisors and controllers
-plug in here without touching the loop.
+``from_config(section, params, n_vehicles, dt)`` (a trajectory: ``from_config(section, n_vehicles)``). What the
+loop calls on a module of each kind is that kind's Protocol in qfc/contracts.py. Later observers, diagnosers,
+supervisors and controllers plug in here without touching the loop.
 """
 
 from __future__ import annotations

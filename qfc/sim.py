@@ -19,11 +19,12 @@ import numpy as np
 from qfc.config import Section, merge
 from qfc.loop import FlightStack, TickRecord, companion_config
 from qfc.messages import Measurement
+from qfc.model import load_vehicle
 from qfc.pose_gate import PoseGate, predict
 from qfc.scenario import load_scenario
 from qfc.wire import mavlink as wire
 from qfc.wire.frames import YawUnwrapper
-from sitl.plant import Plant, PlantConfig, load_vehicle, plant_config
+from sitl.plant import Plant, PlantConfig, plant_config
 from sitl.truthlog import COLUMNS
 
 

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from qfc.config import ConfigError, Section, load_toml, merge, resolve
-from qfc.model import QBall2Params
+from qfc.model import QBall2Params, load_vehicle
 from sitl.disturbances import FanGusts, SinusoidDisturbance
 from sitl.dynamics import ETA1, ROTORS, STATE_SIZE, XI1, QuadrotorDynamics
 from sitl.faults import FaultSchedule
@@ -88,20 +88,6 @@ class PlantConfig:
 
 
 GUST_KEYS = {"mean_speed", "min_speed", "max_speed", "sigma", "tau", "azimuth_deg", "drag_gain"}
-
-
-def load_vehicle(name: str | Path = "qball2", seen: tuple[str, ...] = ()) -> QBall2Params:
-    """A vehicle file (configs/vehicle/NAME.toml); ``base = "NAME"`` in its [vehicle] table starts from another
-    vehicle file and states only what differs."""
-    path = resolve(name, "vehicle")
-    table = dict(load_toml(path).get("vehicle", {}))
-    base = table.pop("base", None)
-    if base is not None:
-        if not isinstance(base, str) or str(path) in seen:
-            raise ConfigError(f"{path} [vehicle] base: must name another vehicle file, without cycles")
-        params = load_vehicle(base, seen + (str(path),))
-        table = {**{k: getattr(params, k) for k in params.__dataclass_fields__}, **table}
-    return QBall2Params.from_table(table, f"{path} [vehicle]")
 
 
 def profile_data(name: str | Path, seen: tuple[str, ...] = ()) -> tuple[Path, dict[str, Any]]:

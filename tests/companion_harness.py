@@ -14,10 +14,11 @@ import numpy as np
 
 from qfc.config import merge
 from qfc.loop import Companion, FlightStack, companion_config
+from qfc.model import load_vehicle
 from qfc.scenario import load_scenario
 from qfc.wire import mavlink as wire
 from qfc.wire.mavlink import mavlink2
-from sitl.plant import Plant, load_vehicle, plant_config
+from sitl.plant import Plant, plant_config
 from sitl.truthlog import COLUMNS
 
 # tamper(k, time_usec, the plant's pose message) -> the messages the companion gets at step k, in order; in real

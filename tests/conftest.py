@@ -10,9 +10,8 @@ from collections.abc import Callable, Iterator
 
 import pytest
 
-from qfc.model import QBall2Params
+from qfc.model import QBall2Params, load_vehicle
 from qfc.procs import Child, start_plant
-from sitl.plant import load_vehicle
 from tests.support import Flights, MavPeer
 
 

@@ -21,7 +21,7 @@ SPEC = load_spec()
 def stack_for(entry) -> FlightStack:
     cfg, src = companion_config(entry.companion or "default", entry.overrides)
     vehicle = load_toml(src).get("vehicle", {}).get("name", "qball2")
-    from sitl.plant import load_vehicle
+    from qfc.model import load_vehicle
 
     return FlightStack(cfg, src, load_vehicle(vehicle), 1, DT)
 

@@ -9,8 +9,9 @@ import pytest
 
 from qfc.config import ConfigError, load_toml, resolve
 from qfc.loop import FlightStack, companion_config
+from qfc.model import load_vehicle
 from qfc.scenario import load_scenario
-from sitl.plant import load_vehicle, plant_config
+from sitl.plant import plant_config
 from tests.support import run_qfc
 
 

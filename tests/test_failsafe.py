@@ -18,8 +18,8 @@ import pytest
 
 from qfc.config import ConfigError, Section
 from qfc.failsafe import FailsafeSettings
+from qfc.ground.mode import current_mode
 from qfc.procs import Child
-from qfc.telemetry.mode import current_mode
 from qfc.wire import mavlink as wire
 from qfc.wire.mavlink import mavlink2
 from sitl.truthlog import read_truth
@@ -262,9 +262,9 @@ def test_a_long_loss_lands_and_spins_down():
 
 def test_the_failsafe_and_the_gate_reach_telemetry():
     """The companion's telemetry (CompanionTelemetry, a tap of the loop) publishes the failsafe as the ``mode`` key's
-    mode and reason (the GCS view's HEARTBEAT and STATUSTEXT read the same qfc.telemetry.mode.current_mode), and
+    mode and reason (the GCS view's HEARTBEAT and STATUSTEXT read the same qfc.ground.mode.current_mode), and
     the gate's refusals in the ``loop`` key's wire counters."""
-    from qfc.telemetry import keys
+    from qfc.ground import keys
     from tests.test_telemetry_publisher import FakeSink, _telemetry
 
     sink = FakeSink()

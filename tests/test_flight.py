@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from qfc.cli import build_stack
+from qfc.loop import build_stack
 from qfc.metrics import index_table, tracking_errors
 from tests.support import counters, last_line
 

@@ -79,8 +79,8 @@ def test_qfc_land_without_a_companion_says_so():
 
 def test_supervisor_telemetry_key_has_its_documented_fields():
     import qfc.sim as sim
+    from qfc.ground import keys
     from qfc.sim import simulate
-    from qfc.telemetry import keys
     from tests.test_telemetry_publisher import FakeSink, _telemetry
 
     sink = FakeSink()

@@ -9,9 +9,8 @@ from qfc.allocation import InverseMixer
 from qfc.controllers.rotor_failure import CONSTRAINED_AXIS, algorithm3, constraint_margins, rate_bounds
 from qfc.diagnosers.abrupt import AbruptChangeEstimator
 from qfc.messages import AttitudeReference, Measurement, StateEstimate, Wrench
-from qfc.model import mixer_matrix
+from qfc.model import load_vehicle, mixer_matrix
 from qfc.supervisor.landing import LandingSettings, SpiralLanding
-from sitl.plant import load_vehicle
 
 P = load_vehicle()
 M = mixer_matrix(P)

@@ -15,7 +15,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from qfc.gcs import GcsView  # noqa: E402
+from qfc.ground.gcs import GcsView  # noqa: E402
 from qfc.messages import Diagnosis  # noqa: E402
 from qfc.procs import Child  # noqa: E402
 from qfc.sim import simulate  # noqa: E402
@@ -142,7 +142,7 @@ GCS_MODE_NAMES = [("disarmed", "OFFBOARD"), ("nominal", "OFFBOARD"), ("accommoda
 def test_a_stock_mavproxy_names_each_qfc_mode(mode, shown):
     """MAVProxy names the mode with pymavlink's mode_string_v10: PX4's main/sub modes, never ArduCopter's table
     (where qfc's old custom_mode 1 read as ACRO)."""
-    from qfc.gcs import heartbeat_message
+    from qfc.ground.gcs import heartbeat_message
 
     for armed in (False, True):
         hb = heartbeat_message(mode, armed, alarm=False)
@@ -151,7 +151,7 @@ def test_a_stock_mavproxy_names_each_qfc_mode(mode, shown):
 
 
 def test_every_qfc_mode_has_a_ground_station_mode():
-    from qfc.gcs import GCS_MODES
+    from qfc.ground.gcs import GCS_MODES
     from qfc.supervisor.modes import MODE_NUMBERS, MODES
 
     assert set(MODES) | {"disarmed"} | set(MODE_NUMBERS) <= set(GCS_MODES) == {m for m, _ in GCS_MODE_NAMES}
@@ -180,7 +180,7 @@ def test_with_a_companion_the_view_is_serviced_by_the_loop_and_a_flood_costs_it_
     DATAGRAMS_PER_SERVICE datagrams, so a flood on the GCS port cannot take a whole period from the loop."""
     import threading
 
-    from qfc.gcs import DATAGRAMS_PER_SERVICE
+    from qfc.ground.gcs import DATAGRAMS_PER_SERVICE
     from qfc.loop import Companion
 
     records = []

@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 
 from qfc.loop import Companion, FlightStack, companion_config
+from qfc.model import load_vehicle
 from qfc.procs import fly_pair
 from qfc.scenario import load_scenario
 from qfc.sim import simulate
 from qfc.wire import mavlink as wire
-from sitl.plant import load_vehicle
 from sitl.truthlog import read_truth
 from tests.companion_harness import wire_pose
 from tests.support import counters, free_udp_port, last_line

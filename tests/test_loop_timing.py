@@ -13,10 +13,9 @@ import pytest
 from qfc.config import Section
 from qfc.diagnosers.abrupt import HYPOTHESES, AbruptChangeEstimator
 from qfc.loop import FlightStack, companion_config, warm_up
-from qfc.model import mixer_matrix
+from qfc.model import load_vehicle, mixer_matrix
 from qfc.realtime import LoopRuntime, LoopSettings
 from qfc.timing import STAGES, TICK, StageTimes
-from sitl.plant import load_vehicle
 
 from .support import run_qfc
 

@@ -31,10 +31,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from qfc.ground.link import GroundLink
+from qfc.ground.publisher import ZenohSink
+from qfc.ground.session import RETRY, SessionSettings
 from qfc.procs import Child
-from qfc.telemetry.ground import GroundLink
-from qfc.telemetry.publisher import ZenohSink
-from qfc.telemetry.session import RETRY, SessionSettings
 from qfc.wire import mavlink as wire
 from qfc.wire.mavlink import mavlink2
 from qfc.wire.signing import write_key

@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import re
 
+from qfc.ground.record import read_recording
 from qfc.procs import Child
-from qfc.record import read_recording
 from tests.ground_support import tcp_endpoint
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

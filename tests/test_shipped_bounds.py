@@ -14,8 +14,8 @@ import pytest
 
 from qfc.config import ConfigError
 from qfc.loop import FlightStack, companion_config
+from qfc.model import load_vehicle
 from qfc.scenario import load_scenario
-from sitl.plant import load_vehicle
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 

@@ -17,7 +17,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from qfc.cli import main as qfc_main  # noqa: E402
-from qfc.gcs import GcsView  # noqa: E402
+from qfc.ground.gcs import GcsView  # noqa: E402
 from qfc.procs import Child  # noqa: E402
 from qfc.sim import simulate  # noqa: E402
 from qfc.wire import mavlink as wire  # noqa: E402

@@ -12,9 +12,9 @@ from collections import defaultdict
 
 import pytest
 
+from qfc.ground.link import GroundLink
+from qfc.ground.session import SessionSettings
 from qfc.procs import Child
-from qfc.telemetry.ground import GroundLink
-from qfc.telemetry.session import SessionSettings
 from tests.ground_support import tcp_endpoint, wait_until
 
 FLIGHT_S = 7.0

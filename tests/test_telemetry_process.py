@@ -1,9 +1,9 @@
-"""The publisher's own process (``[telemetry] publisher = "process"``, qfc/telemetry/process.py and worker.py):
+"""The publisher's own process (``[telemetry] publisher = "process"``, qfc/ground/process.py and worker.py):
 the same samples as the thread's at a real zenoh subscriber, the status queryable and the liveliness token
 answered by the worker, drops counted and nothing waited for when the worker falls behind, and no worker left
 behind: after close(), after a failed start, and after its parent (a real ``qfc fly``) is killed with SIGKILL.
 
-Zenoh: peers on explicit 127.0.0.1 endpoints, multicast scouting off (qfc.telemetry.session); every session and
+Zenoh: peers on explicit 127.0.0.1 endpoints, multicast scouting off (qfc.ground.session); every session and
 process a test starts is closed or stopped, also when it fails.
 """
 
@@ -23,12 +23,12 @@ import numpy as np
 import pytest
 
 from qfc.config import ConfigError
+from qfc.ground import keys
+from qfc.ground.link import GroundLink
+from qfc.ground.publisher import CompanionTelemetry, PlantTelemetry
+from qfc.ground.session import SessionSettings, TelemetryConfig
 from qfc.procs import Child
 from qfc.sim import simulate
-from qfc.telemetry import keys
-from qfc.telemetry.ground import GroundLink
-from qfc.telemetry.publisher import CompanionTelemetry, PlantTelemetry
-from qfc.telemetry.session import SessionSettings, TelemetryConfig
 from sitl.plant import Plant, plant_config
 from tests.ground_support import tcp_endpoint, wait_until
 from tests.support import alive, pids_with_argument
@@ -265,7 +265,7 @@ def test_close_kills_a_worker_that_does_not_exit(flight, capsys):
 def test_a_session_error_is_a_config_error_and_leaves_no_worker(flight):
     """The listen endpoint taken: the worker's session fails; the parent raises the one-line ConfigError the
     thread's session would (the CLI's exit 2) and the worker is gone."""
-    from qfc.telemetry.session import open_session
+    from qfc.ground.session import open_session
 
     _, stack = flight
     endpoint = tcp_endpoint()
@@ -331,7 +331,7 @@ def test_the_worker_exits_when_its_companion_is_killed(children, plant, ground):
 @pytest.mark.parametrize("added", [0, 5, 200, 201, 1234])
 def test_the_recent_latencies_reach_the_worker_in_order(added):
     """The loop thread sends LatencyRecord's ring as it lies (cheap); the worker orders it as recent() does."""
-    from qfc.telemetry.publisher import in_order, recent_latencies
+    from qfc.ground.publisher import in_order, recent_latencies
     from qfc.timing import LatencyRecord
 
     record = LatencyRecord()

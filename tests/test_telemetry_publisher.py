@@ -13,12 +13,12 @@ import pytest
 
 from qfc.cli import main
 from qfc.config import ConfigError
+from qfc.ground import keys
+from qfc.ground.publisher import CompanionTelemetry, PlantTelemetry
+from qfc.ground.queue import BackgroundQueue
+from qfc.ground.session import SessionSettings, TelemetryConfig
 from qfc.messages import Diagnosis
 from qfc.sim import simulate
-from qfc.telemetry import keys
-from qfc.telemetry.publisher import CompanionTelemetry, PlantTelemetry
-from qfc.telemetry.queue import BackgroundQueue
-from qfc.telemetry.session import SessionSettings, TelemetryConfig
 from sitl.plant import Plant, plant_config
 
 
@@ -196,7 +196,7 @@ def test_bad_vehicle_on_the_command_line_is_one_line(capsys):
 
 
 def test_listen_endpoint_taken_is_one_line(capsys):
-    from qfc.telemetry.session import open_session
+    from qfc.ground.session import open_session
     from tests.ground_support import tcp_endpoint
 
     endpoint = tcp_endpoint()

@@ -7,9 +7,9 @@ import re
 import threading
 from collections import defaultdict
 
+from qfc.ground.link import GroundLink
+from qfc.ground.session import SessionSettings
 from qfc.procs import Child
-from qfc.telemetry.ground import GroundLink
-from qfc.telemetry.session import SessionSettings
 from tests.ground_support import tcp_endpoint, wait_until
 
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from qfc.cli import build_stack  # noqa: E402
+from qfc.loop import build_stack  # noqa: E402
 from qfc.metrics import format_table, index_table, tracking_errors  # noqa: E402
 from qfc.procs import fly_pair  # noqa: E402
 from sitl.truthlog import read_truth  # noqa: E402

@@ -38,9 +38,9 @@ def free_tcp_endpoint() -> str:
 
 def in_process(variant: str, duration: float, endpoint: str) -> dict[str, np.ndarray]:
     import qfc.sim as sim
-    from qfc.gcs import GcsView
-    from qfc.telemetry.publisher import CompanionTelemetry
-    from qfc.telemetry.session import SessionSettings, TelemetryConfig
+    from qfc.ground.gcs import GcsView
+    from qfc.ground.publisher import CompanionTelemetry
+    from qfc.ground.session import SessionSettings, TelemetryConfig
 
     taps: list = []
     tap_ns: list[int] = []
@@ -134,8 +134,8 @@ def realtime(seconds: float, with_telemetry: bool) -> str:
 
 def plant_hook(duration: float, endpoint: str) -> np.ndarray:
     """PlantTelemetry.after_step's time per plant step (what the plant's loop pays), in us."""
-    from qfc.telemetry.publisher import PlantTelemetry
-    from qfc.telemetry.session import SessionSettings, TelemetryConfig
+    from qfc.ground.publisher import PlantTelemetry
+    from qfc.ground.session import SessionSettings, TelemetryConfig
     from sitl.plant import Plant, plant_config
 
     cfg = plant_config("realistic", {"plant": {"duration": duration, "seed": 1}})

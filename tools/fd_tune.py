@@ -36,7 +36,7 @@ from qfc.diagnosers.campaign import Flight, scenario_companion
 from qfc.diagnosers.fd import FaultDiagnoser, ResidualMonitor, read_settings
 from qfc.diagnosers.report import report_flights, settings_text
 from qfc.messages import Measurement
-from sitl.plant import load_vehicle
+from qfc.model import load_vehicle
 
 TRUTH_KEYS = ("phi", "theta", "T_cmd1", "T_cmd2", "T_cmd3", "T_cmd4")
 

@@ -58,11 +58,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from qfc.model import load_vehicle  # noqa: E402
 from qfc.procs import Child, start_plant  # noqa: E402
 from qfc.wire import mavlink as wire  # noqa: E402
 from qfc.wire import signing as link_signing  # noqa: E402
 from qfc.wire.mavlink import mavlink2  # noqa: E402
-from sitl.plant import load_vehicle  # noqa: E402
 from sitl.truthlog import read_truth  # noqa: E402
 
 LOOPBACK = "127.0.0.1"

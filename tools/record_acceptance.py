@@ -20,8 +20,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from qfc.ground.record import read_recording  # noqa: E402
 from qfc.procs import Child, start_plant  # noqa: E402
-from qfc.record import read_recording  # noqa: E402
 
 
 def main() -> int:

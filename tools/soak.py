@@ -8,7 +8,7 @@ Processes, all on 127.0.0.1 with free ports, MAVLink signed with a fresh `qfc ke
     qfc fly --realtime --telemetry       the scenario's companion (hover: the default, fault-tolerant one);
                                          zenoh peer listening on tcp/127.0.0.1:C, connecting to R
 
-Every session is a zenoh peer with multicast scouting off (qfc/telemetry/session.py) and explicit loopback
+Every session is a zenoh peer with multicast scouting off (qfc/ground/session.py) and explicit loopback
 endpoints; the vehicle is named `soak` so that its keys stay apart from any other flight's. The recorder listens
 before the publishers start, so it holds the flight from the first sample on.
 
@@ -66,8 +66,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from qfc.ground import keys  # noqa: E402
 from qfc.procs import Child, start_plant  # noqa: E402
-from qfc.telemetry import keys  # noqa: E402
 
 LOOPBACK = "127.0.0.1"
 VEHICLE = "soak"
@@ -86,7 +86,7 @@ FLOOR_Z = 0.15  # m: below this the vehicle is on (or at) the floor
 MAX_TILT_DEG = 60.0
 SETTLE_S = 10.0  # s after the companion's first command before the vehicle must be flying
 RATE_SHORTFALL = 0.05  # recorded may fall this far below duration x rate: a state sample goes out for each 10 ms
-# of sim time in which the companion flew a pose (qfc/telemetry/publisher.py _Decimator); in real time a stretch
+# of sim time in which the companion flew a pose (qfc/ground/publisher.py _Decimator); in real time a stretch
 # whose poses were all skipped (missed deadlines) has none
 RATE_EXCESS = 0.005  # and exceed it by this much (plus a few samples for the ends)
 

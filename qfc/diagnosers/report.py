@@ -20,9 +20,8 @@ from qfc.diagnosers.campaign import Flight, diagnoser_settings, fly_seeds
 from qfc.diagnosers.isolation import identification_matrix
 from qfc.diagnosers.reduced_ftsmo import CHANNELS
 from qfc.metrics import rms_index
-from qfc.model import mixer_matrix
+from qfc.model import load_vehicle, mixer_matrix
 from qfc.scenario import load_scenario
-from sitl.plant import load_vehicle
 
 
 def windows(t: np.ndarray, active: np.ndarray) -> list[tuple[float, float | None]]:

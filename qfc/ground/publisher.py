@@ -1,4 +1,4 @@
-"""The companion's and the plant's telemetry publishers (keys and fields: qfc/telemetry/keys.py, README).
+"""The companion's and the plant's telemetry publishers (keys and fields: qfc/ground/keys.py, README).
 
 The control loop calls :class:`CompanionTelemetry` as a tap with each TickRecord. On most ticks it only
 compares the sim time with the next decimation instant; on a state tick it copies the tick's arrays (the
@@ -6,7 +6,7 @@ observer's estimate is a view of its state, so it must be copied before the next
 without waiting. Where they go is ``[telemetry] publisher``:
 
 - ``"process"`` (the default): one flat float64 row for all vehicles goes down a non-blocking pipe to the
-  publisher's own process (qfc/telemetry/process.py, qfc/telemetry/worker.py), which owns the zenoh session,
+  publisher's own process (qfc/ground/process.py, qfc/ground/worker.py), which owns the zenoh session,
   encodes JSON and puts: nothing of it holds the loop's GIL.
 - ``"thread"``: the arrays' ``tolist()`` go into a :class:`BackgroundQueue`, whose thread in the loop's process
   encodes and puts (it holds the GIL while it does: the loop thread waits for it, up to the switch interval).
@@ -26,10 +26,10 @@ from typing import Any
 
 import numpy as np
 
-from qfc.telemetry import keys
-from qfc.telemetry.mode import current_mode
-from qfc.telemetry.queue import BackgroundQueue
-from qfc.telemetry.session import SessionSettings, TelemetryConfig, open_session
+from qfc.ground import keys
+from qfc.ground.mode import current_mode
+from qfc.ground.queue import BackgroundQueue
+from qfc.ground.session import SessionSettings, TelemetryConfig, open_session
 
 # Flat row layout of one state tick: (key, field, width, getter over the TickRecord -> (N, width) or (N,)).
 _LAYOUT: list[tuple[str, str, int, Callable[[Any], np.ndarray]]] = [
@@ -244,7 +244,7 @@ class CompanionTelemetry:
     with a supervisor in the stack, /mode reports its mode and /supervisor its decisions. ``cfg.publisher``
     chooses where the samples are encoded and put (the module's docstring); a ``sink`` given (tests) is always
     fed by the thread. ``queue`` is the hand-off (its counters are the ``loop`` key's ``telemetry``), ``sink``
-    what puts (``published``); with the process, ``worker`` is both (qfc.telemetry.process.PublisherProcess).
+    what puts (``published``); with the process, ``worker`` is both (qfc.ground.process.PublisherProcess).
     """
 
     def __init__(self, stack, cfg: TelemetryConfig, settings: SessionSettings, vehicles: list[str] | None = None,
@@ -273,7 +273,7 @@ class CompanionTelemetry:
         self.worker = None
         self._row_error = False
         if self.process:
-            from qfc.telemetry import process
+            from qfc.ground import process
 
             self._proc = process
             self._rows = self._row_layouts()
@@ -481,7 +481,7 @@ class PlantTelemetry:
         self.process = sink is None and getattr(cfg, "publisher", "thread") == "process"
         self.worker = None
         if self.process:
-            from qfc.telemetry import process
+            from qfc.ground import process
 
             self._proc = process
             self.worker = process.PublisherProcess({"role": "plant", "settings": asdict(settings),

@@ -1,7 +1,7 @@
 """``qfc record``: every telemetry sample of a vehicle into an MCAP file (Foxglove Studio reads it).
 
 One channel per key expression (topic ``qfc/<vehicle>/<key>``, message encoding ``json``, schema encoding
-``jsonschema`` from qfc/telemetry/keys.py); log_time = when the recorder received the sample, publish_time =
+``jsonschema`` from qfc/ground/keys.py); log_time = when the recorder received the sample, publish_time =
 the sample's ``wall``, sequence = its ``seq``. Liveliness changes go on the channel ``qfc/<vehicle>/liveliness``
 ({"token", "alive", "wall"}). The summary (per key: samples, first/last seq, sequence gaps) is printed at the
 end and stored as MCAP metadata ``qfc.record``. A sequence gap is a sample the publisher numbered but the
@@ -17,9 +17,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from qfc.telemetry import keys
-from qfc.telemetry.ground import GroundLink
-from qfc.telemetry.session import SessionSettings
+from qfc.ground import keys
+from qfc.ground.link import GroundLink
+from qfc.ground.session import SessionSettings
 
 LIVELINESS_SCHEMA = {"type": "object", "properties": {"token": {"type": "string"}, "alive": {"type": "boolean"},
                                                       "wall": {"type": "number"}}}

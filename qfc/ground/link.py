@@ -11,8 +11,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from qfc.telemetry import keys
-from qfc.telemetry.session import SessionSettings, open_session
+from qfc.ground import keys
+from qfc.ground.session import SessionSettings, open_session
 
 SampleCallback = Callable[[str, dict[str, Any], float], None]  # (key name, sample, wall time received)
 AliveCallback = Callable[[str, bool, float], None]  # (token key name, alive, wall time)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import signal
 import threading
 
-from qfc.telemetry.session import SessionSettings, open_session
+from qfc.ground.session import SessionSettings, open_session
 
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 

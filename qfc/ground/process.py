@@ -3,11 +3,11 @@
 A publisher thread in the loop's process turns rows into JSON and calls zenoh in Python, holding the GIL
 that the loop thread then waits for (issue 13). With ``publisher = "process"`` the loop's process keeps only the
 hand-off: the tap builds each frame (a flat float64 row and a small header, or a small pickle) and writes it
-to a pipe whose write end is non-blocking; ``python -m qfc.telemetry.worker`` (qfc/telemetry/worker.py) reads
+to a pipe whose write end is non-blocking; ``python -m qfc.ground.worker`` (qfc/ground/worker.py) reads
 the pipe, owns the zenoh session, encodes and puts, and answers the status queryable.
 
 :class:`PublisherProcess` is the parent's handle. Nothing on the loop thread waits: ``put`` queues a frame
-(at most ``maxlen``: the oldest is dropped and counted, as qfc.telemetry.queue does) and ``flush`` writes what
+(at most ``maxlen``: the oldest is dropped and counted, as qfc.ground.queue does) and ``flush`` writes what
 the pipe takes now (one ``writev``); the rest goes with the next ``flush``. The worker exits when the pipe
 reaches EOF (the parent closed it, exited or died; it also checks ``getppid()``); ``close`` sends what is
 queued and a QUIT frame, closes the pipe and waits for the worker's last report (its counters) and exit,
@@ -41,9 +41,9 @@ from qfc.config import ConfigError
 INIT, STATE, TRUTH, MODE, LOOP, QUIT = b"I", b"S", b"T", b"M", b"L", b"Q"
 LENGTH = struct.Struct("<I")  # bytes after the length field
 ROW = struct.Struct("<IcddQB")  # length, kind, t, wall, seq, flags; then the float64 row
-# Flags of a state row: which optional parts follow the main layout (qfc.telemetry.publisher).
+# Flags of a state row: which optional parts follow the main layout (qfc.ground.publisher).
 HAS_FD, HAS_SUPERVISOR, HAS_FAST = 1, 2, 4
-WORKER_MODULE = "qfc.telemetry.worker"
+WORKER_MODULE = "qfc.ground.worker"
 _WRITEV_MAX = 64  # buffers per writev (IOV_MAX is 1024 on Linux)
 PIPE_SIZE = 1 << 20  # ask Linux for a 1 MiB pipe (about 2,000 state rows of one vehicle); best effort
 _ROOT = str(Path(__file__).resolve().parents[2])  # the folder that holds the qfc package
@@ -64,11 +64,11 @@ def row_frame(kind: bytes, t: float, wall: float, seq: int, flags: int, row: byt
 
 
 class PublisherProcess:
-    """Starts the worker with ``init`` (see qfc/telemetry/worker.py), waits until it is ready, then feeds it:
+    """Starts the worker with ``init`` (see qfc/ground/worker.py), waits until it is ready, then feeds it:
     ``put`` queues a frame, ``flush`` writes what is queued (one ``writev``: the tap calls it once per tick
     that handed something over, so a health tick's three frames cost one system call).
 
-    Duck-types the parts of :class:`qfc.telemetry.queue.BackgroundQueue` the publishers use (``put``,
+    Duck-types the parts of :class:`qfc.ground.queue.BackgroundQueue` the publishers use (``put``,
     ``counters``, ``close``, ``queued``, ``dropped``, ``handled``, ``sink_errors``) and of the zenoh sink
     (``published``). The worker's own counters (handled, published, sink_errors) reach the parent with its last
     report, at ``close``; while it runs they are in the ``loop`` key it publishes.

@@ -13,13 +13,13 @@ from pathlib import Path
 from typing import Any
 
 from qfc.config import ConfigError, Section, load_toml, resolve
-from qfc.telemetry.keys import check_vehicle
+from qfc.ground.keys import check_vehicle
 
 DEFAULT_COMPANION_ENDPOINT = "tcp/127.0.0.1:7450"
 ROLES = ("companion", "plant", "ground")
 RETRY = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}  # connect/retry of every session
 MODES = ("peer", "client")
-PUBLISHERS = ("process", "thread")  # where the loop's samples are encoded and put (qfc/telemetry/publisher.py)
+PUBLISHERS = ("process", "thread")  # where the loop's samples are encoded and put (qfc/ground/publisher.py)
 
 
 @dataclass

@@ -1,10 +1,10 @@
-"""``python -m qfc.telemetry.worker``: the telemetry publisher's process (``[telemetry] publisher = "process"``).
+"""``python -m qfc.ground.worker``: the telemetry publisher's process (``[telemetry] publisher = "process"``).
 
-Started by :class:`qfc.telemetry.process.PublisherProcess`, never by hand. It reads frames from stdin (the
-protocol: qfc/telemetry/process.py): first its settings (the zenoh session, the vehicles, the row layouts, the
+Started by :class:`qfc.ground.process.PublisherProcess`, never by hand. It reads frames from stdin (the
+protocol: qfc/ground/process.py): first its settings (the zenoh session, the vehicles, the row layouts, the
 static part of the status answer), then the rows and events the loop hands over. It owns the zenoh session:
 the liveliness token, the status queryable (answered from the latest mode and loop health the parent sent),
-the JSON encoding and the puts, with the same samples as the publisher's thread (qfc.telemetry.publisher).
+the JSON encoding and the puts, with the same samples as the publisher's thread (qfc.ground.publisher).
 
 It exits, closing its session (so the liveliness token goes away), on a QUIT frame (after publishing what came
 before it), on EOF (the parent closed the pipe, exited or died: what is still unread is not published), when
@@ -27,8 +27,8 @@ from typing import Any, TextIO
 import numpy as np
 
 from qfc.config import ConfigError
-from qfc.telemetry import keys
-from qfc.telemetry.process import (
+from qfc.ground import keys
+from qfc.ground.process import (
     HAS_FAST,
     HAS_FD,
     HAS_SUPERVISOR,
@@ -41,7 +41,7 @@ from qfc.telemetry.process import (
     STATE,
     TRUTH,
 )
-from qfc.telemetry.publisher import (
+from qfc.ground.publisher import (
     ZenohSink,
     finish_health,
     finish_state,
@@ -50,10 +50,10 @@ from qfc.telemetry.publisher import (
     truth_sample,
     unpack_row,
 )
-from qfc.telemetry.session import SessionSettings
+from qfc.ground.session import SessionSettings
 
 PARENT_CHECK_S = 0.2  # how often a worker waiting for its settings checks that its parent is alive
-POLL_S = 0.01  # how often the worker looks into the pipe (qfc.telemetry.queue's thread wakes as often)
+POLL_S = 0.01  # how often the worker looks into the pipe (qfc.ground.queue's thread wakes as often)
 
 
 class Worker:

@@ -9,8 +9,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 from qfc.config import parse_address
-from qfc.telemetry.router import DEFAULT_ROUTER_ENDPOINT
-from qfc.telemetry.session import DEFAULT_COMPANION_ENDPOINT, MODES, SessionSettings, TelemetryConfig
+from qfc.ground.router import DEFAULT_ROUTER_ENDPOINT
+from qfc.ground.session import DEFAULT_COMPANION_ENDPOINT, MODES, SessionSettings, TelemetryConfig
 
 
 def _zenoh_options(p: argparse.ArgumentParser, listen: bool = True) -> None:
@@ -47,7 +47,7 @@ def settings_from(args, role: str) -> tuple[TelemetryConfig, SessionSettings]:
     cfg = TelemetryConfig.load(args.telemetry_config)
     if args.vehicle:
         from qfc.config import ConfigError
-        from qfc.telemetry.keys import check_vehicle
+        from qfc.ground.keys import check_vehicle
 
         try:
             cfg.vehicle = check_vehicle(args.vehicle)
@@ -62,7 +62,7 @@ def attach_companion_telemetry(args, stack, companion) -> list[Callable[[], None
     closers: list[Callable[[], None]] = []
     try:
         if args.telemetry:
-            from qfc.telemetry.publisher import CompanionTelemetry
+            from qfc.ground.publisher import CompanionTelemetry
 
             cfg, settings = settings_from(args, "companion")
             tele = CompanionTelemetry(stack, cfg, settings, companion=companion)
@@ -70,7 +70,7 @@ def attach_companion_telemetry(args, stack, companion) -> list[Callable[[], None
             print(f"[fly] telemetry on zenoh ({settings.mode}, listen={settings.listen}, "
                   f"connect={settings.connect}) under qfc/{cfg.vehicle}/", flush=True)
         if args.gcs_port is not None:
-            from qfc.gcs import GcsView
+            from qfc.ground.gcs import GcsView
 
             gcs = GcsView(stack, args.gcs_port, targets=args.gcs_target, companion=companion, rate_hz=args.gcs_rate)
             closers.append(lambda: (gcs.close(), print(f"[fly] {gcs.summary()}", flush=True)))
@@ -85,7 +85,7 @@ def attach_companion_telemetry(args, stack, companion) -> list[Callable[[], None
 def attach_plant_telemetry(args, server) -> list[Callable[[], None]]:
     if not args.telemetry:
         return []
-    from qfc.telemetry.publisher import PlantTelemetry
+    from qfc.ground.publisher import PlantTelemetry
 
     cfg, settings = settings_from(args, "plant")
     try:
@@ -153,14 +153,14 @@ def add_ground_verbs(sub) -> None:
 
 
 def cmd_monitor(args) -> int:
-    from qfc.monitor import run_monitor
+    from qfc.ground.monitor import run_monitor
 
     cfg, settings = settings_from(args, "ground")
     return run_monitor(settings, cfg.vehicle, refresh_hz=args.refresh, duration=args.duration)
 
 
 def cmd_record(args) -> int:
-    from qfc.record import run_record
+    from qfc.ground.record import run_record
 
     cfg, settings = settings_from(args, "ground")
     return run_record(settings, cfg.vehicle, args.out, duration=args.duration, until_lost=args.until_lost,
@@ -168,12 +168,12 @@ def cmd_record(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from qfc.plot import run_plot
+    from qfc.ground.plot import run_plot
 
     return run_plot(args.recording, args.out, t0=args.t0)
 
 
 def cmd_router(args) -> int:
-    from qfc.telemetry.router import run_router
+    from qfc.ground.router import run_router
 
     return run_router(args.listen or [DEFAULT_ROUTER_ENDPOINT], args.connect, args.duration)

@@ -39,8 +39,8 @@ import time
 
 import numpy as np
 
-from qfc.telemetry.mode import current_mode
-from qfc.telemetry.queue import BackgroundQueue
+from qfc.ground.mode import current_mode
+from qfc.ground.queue import BackgroundQueue
 from qfc.wire import frames
 from qfc.wire import mavlink as wire
 from qfc.wire.mavlink import mavlink2

@@ -6,7 +6,7 @@ The worker wakes every ``poll_s`` seconds (and calls ``on_wake``), takes everyth
 ``sink`` as one batch; an exception in the sink is counted and printed once, never raised into the loop.
 
 With ``threaded=False`` there is no worker: the owner calls :meth:`service` (one wake-up's work) where it has
-time, e.g. the control loop in the slack after a tick's answer (qfc.gcs: no second thread then competes with the
+time, e.g. the control loop in the slack after a tick's answer (qfc.ground.gcs: no second thread then competes with the
 loop for the interpreter's lock).
 """
 

@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 
 from qfc.figures import pyplot, save_figure
+from qfc.ground.record import read_recording
 from qfc.metrics import format_table, index_table
-from qfc.record import read_recording
 
 ROTOR_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
 

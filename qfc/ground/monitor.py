@@ -21,8 +21,8 @@ from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
 
-from qfc.telemetry.ground import GroundLink
-from qfc.telemetry.session import SessionSettings
+from qfc.ground.link import GroundLink
+from qfc.ground.session import SessionSettings
 
 RATE_WINDOW_S = 2.0
 CHANNELS = ("z", "phi", "theta", "psi")  # residual channels of (38)

@@ -207,6 +207,9 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="bounds file to write")
     p.add_argument("--duration", type=SECONDS, help="flight length in s (default: the scenario's)")
     p.add_argument("--jobs", type=COUNT, default=1, help="flights in parallel (default 1)")
+    p.add_argument("--vehicles", type=vehicle_list, metavar="LIST",
+                   help="drawn vehicles to calibrate over ([plant] vehicle_draw, e.g. 1-10 or 1,3,5-7): --flights "
+                        "seeded flights of each, every flight its own seed; the bounds file records them")
 
     p = sub.add_parser("report", help="evaluation reports (sub-commands)", description=(
         "Fly scenarios and print evaluation tables. `fd`: fault diagnosis against the plant's truth."))
@@ -222,6 +225,9 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     q.add_argument("--jobs", type=COUNT, default=1, help="flights in parallel (default 1)")
     q.add_argument("--out", type=Path, help="folder for the PNG figures (default runs/fd-<scenario>-<time>)")
     q.add_argument("--no-plots", action="store_true", help="print the tables only")
+    q.add_argument("--vehicles", type=vehicle_list, metavar="LIST",
+                   help="drawn vehicles to fly ([plant] vehicle_draw, e.g. 11-30): --seeds flights of each, every "
+                        "flight its own seed from --seed0 on")
     p = sub.add_parser("campaign", help="a sweep of seeded batch flights -> one results row per flight",
                        description=(
         "Fly a campaign spec (configs/campaigns/, docs/campaigns.md): the Cartesian product of its sweep axes "
@@ -407,10 +413,26 @@ def cmd_keygen(args) -> int:
     return 0
 
 
+def vehicle_list(text: str) -> list[int]:
+    """--vehicles: drawn vehicles as a comma-separated list of draws N and runs A-B (draw 0: the nominal one)."""
+    out: list[int] = []
+    for part in text.split(","):
+        a, sep, b = part.strip().partition("-")
+        try:
+            lo, hi = int(a), int(b) if sep else int(a)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected draws like 1-10 or 1,3,5-7") from None
+        if lo < 0 or hi < lo:
+            raise argparse.ArgumentTypeError(f"{text!r}: a run A-B needs 0 <= A <= B")
+        out += [v for v in range(lo, hi + 1) if v not in out]
+    return out
+
+
 def cmd_calibrate(args) -> int:
     from qfc.diagnosers.campaign import calibrate
 
-    return calibrate(args.scenario, args.flights, args.seed0, args.margin, args.out, args.jobs, args.duration)
+    return calibrate(args.scenario, args.flights, args.seed0, args.margin, args.out, args.jobs, args.duration,
+                     args.vehicles)
 
 
 def cmd_report(args) -> int:
@@ -418,7 +440,7 @@ def cmd_report(args) -> int:
         from qfc.diagnosers.report import report_fd
 
         return report_fd(args.scenario, list(range(args.seed0, args.seed0 + args.seeds)), args.duration,
-                         args.jobs, None if args.no_plots else args.out or True)
+                         args.jobs, None if args.no_plots else args.out or True, args.vehicles)
     if args.report == "compare":
         from qfc.controllers.compare import run_compare
 

@@ -1,6 +1,8 @@
 """Calibrated disturbance bounds (41) and D (40): the file ``qfc calibrate`` writes and the diagnoser reads.
 
-A bounds file (configs/diagnoser/NAME.toml) holds the observed extremes of the test function mu(chi3) over
+A bounds file (configs/diagnoser/NAME.toml) says what it was calibrated on ([calibration]: scenarios, seeds, the
+SITL profile and, for a campaign over drawn vehicles, the vehicle draw and seed of every flight) and holds the observed
+extremes of the test function mu(chi3) over
 fault-free flights, the margin, the bounds (41) = (1 + margin) * observed extremes (each widened away from
 zero, with zero always inside [lower, upper]) and D_n = max(|lower_n|, |upper_n|). It also records the
 observer and test-function settings it was measured with (bounds are only valid for those settings: the
@@ -25,7 +27,23 @@ from qfc.diagnosers.isolation import DisturbanceBounds
 from qfc.diagnosers.reduced_ftsmo import CHANNELS
 
 # Settings that change the residuals or the test function: a bounds file is valid only for the same values.
-SETTINGS = ("delta", "recursive_coefficients", "discretization", "window", "start_time")
+SETTINGS = ("delta", "recursive_coefficients", "discretization", "window", "start_time", "trim", "trim_start",
+            "trim_end", "trim_limit", "drift_time", "bridge_gaps")
+# What a bounds file written before a setting existed measured (the setting's default then: no trim).
+SETTING_DEFAULTS: dict[str, Any] = {"trim": False, "trim_start": 4.0, "trim_end": 13.0, "trim_limit": 0.12,
+                                    "drift_time": 10.0, "bridge_gaps": 0.0}
+# What the newer settings mean, written next to them (qfc/diagnosers/fd.py read_settings, class Trim).
+SETTING_NOTES = {
+    "trim": "the residuals are the trimmed model's (qfc/diagnosers/fd.py, class Trim)",
+    "trim_start": "s after the first pose: the trim window (the vehicle's own trim, learnt in flight) starts",
+    "trim_end": "s after the first pose: ... and ends; the diagnoser arms at trim_end + window",
+    "trim_limit": "largest |apparent LOE| (fraction of the thrust) of a healthy rotor's trim",
+    "drift_time": "s: time constant of the tracker of a loss common to the four rotors (battery sag)",
+    "bridge_gaps": "s: gaps in the poses up to this long are bridged by the residual observer's model",
+}
+# Settings that cannot change the residuals while another one has a given value (no trim learnt: its window,
+# limit and tracker do not matter).
+IRRELEVANT_UNLESS = {"trim_start": "trim", "trim_end": "trim", "trim_limit": "trim", "drift_time": "trim"}
 # Companion tables that do not change the residuals of fault-free flight (the diagnoser's own settings are
 # checked by SETTINGS; the supervisor acts on faults only; the pose gate and the failsafe act only on refused or
 # missing poses).
@@ -99,15 +117,27 @@ class Calibration:
             f"duration = {prov.get('duration', 0.0):g}",
             f'date = "{prov.get("date", "")}"',
             f"margin = {self.margin:g}",
-            "", "[settings]  # the diagnoser refuses these bounds if its own settings differ",
         ]
+        if prov.get("profile"):
+            lines.append(f'profile = "{prov["profile"]}"  # the SITL profile the flights flew (configs/sitl/)')
+        if prov.get("vehicles"):
+            lines += [f"vehicles = [{', '.join(str(v) for v in prov['vehicles'])}]  # [plant] vehicle_draw of "
+                      "each flight (0: the nominal vehicle)",
+                      f"flight_seeds = [{', '.join(str(s) for s in prov.get('flight_seeds', []))}]  # and its seed"]
+        lines += ["", "[settings]  # the diagnoser refuses these bounds if its own settings differ"]
         for key in SETTINGS:
-            value = self.settings[key]
-            if isinstance(value, str):
+            value = self.settings.get(key, SETTING_DEFAULTS.get(key))
+            if isinstance(value, bool):
+                note = f"  # {SETTING_NOTES[key]}" if key in SETTING_NOTES else ""
+                lines.append(f"{key} = {'true' if value else 'false'}{note}")
+            elif key in SETTING_NOTES:
+                lines.append(f"{key} = {value:g}  # {SETTING_NOTES[key]}")
+            elif isinstance(value, str):
                 lines.append(f'{key} = "{value}"')
             else:
                 lines.append(f"{key} = {vec(np.asarray(value)) if isinstance(value, list | tuple) else f'{value:g}'}")
-        lines += ["", "[observed]  # extremes of mu(chi3) over all calibration flights, t >= start_time",
+        armed = "start_time" if not self.settings.get("trim") else "trim_end + window (the arming)"
+        lines += ["", f"[observed]  # extremes of mu(chi3) over all calibration flights, t >= {armed}",
                   f"lower = {vec(self.observed_lower)}", f"upper = {vec(self.observed_upper)}",
                   "", "[bounds]", f"lower = {vec(self.bounds.lower)}  # (41) d_lower",
                   f"upper = {vec(self.bounds.upper)}  # (41) d_upper",
@@ -150,22 +180,30 @@ def load_calibration(name: str, where: str) -> Calibration:
             settings[key] = s.vector(key, 4)
         elif key == "discretization":
             settings[key] = s.string(key, "euler")
+        elif key == "trim":
+            settings[key] = s.boolean(key, SETTING_DEFAULTS[key])
         else:
-            settings[key] = s.number(key)
+            settings[key] = s.number(key, SETTING_DEFAULTS[key]) if key in SETTING_DEFAULTS else s.number(key)
     return Calibration(DisturbanceBounds(lower, upper), np.array(o.vector("lower", 4)),
                        np.array(o.vector("upper", 4)), c.number("margin"), settings,
-                       {"scenario": c.string("scenario", ""), "source": src}, dict(data.get("companion", {})))
+                       {"scenario": c.string("scenario", ""), "source": src, "profile": c.string("profile", ""),
+                        "vehicles": [int(v) for v in c.table.get("vehicles", [])],
+                        "flight_seeds": [int(v) for v in c.table.get("flight_seeds", [])]},
+                       dict(data.get("companion", {})))
 
 
 def check_settings(cal: Calibration, settings: dict[str, Any], where: str) -> None:
     for key in SETTINGS:
-        mine, theirs = settings[key], cal.settings[key]
-        if isinstance(mine, str) or isinstance(theirs, str):
+        mine, theirs = settings.get(key, SETTING_DEFAULTS.get(key)), cal.settings.get(key, SETTING_DEFAULTS.get(key))
+        gate = IRRELEVANT_UNLESS.get(key)
+        if gate is not None and not settings.get(gate) and not cal.settings.get(gate):
+            continue
+        if isinstance(mine, str | bool) or isinstance(theirs, str | bool):
             same = mine == theirs
         else:
             a, b = np.asarray(mine, float), np.asarray(theirs, float)
             same = a.shape == b.shape and np.allclose(a, b)
         if not same:
-            raise ConfigError(f"{where} {key}: {settings[key]} differs from the {cal.settings[key]} that the bounds "
+            raise ConfigError(f"{where} {key}: {mine} differs from the {theirs} that the bounds "
                               f"in {cal.provenance.get('source')} were calibrated with; recalibrate "
                               "(`qfc calibrate`) or use the same setting")

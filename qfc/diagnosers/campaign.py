@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from qfc.config import CONFIG_DIR, ConfigError, Section
+from qfc.config import CONFIG_DIR, ConfigError, Section, merge
 from qfc.diagnosers.bounds import Calibration, flatten, observed_extremes, widen
-from qfc.diagnosers.fd import read_settings
+from qfc.diagnosers.fd import arm_time, read_settings
 from qfc.scenario import Scenario, load_scenario
 
 
@@ -33,17 +33,27 @@ class Flight:
     alarms: np.ndarray  # (K, 4) bool
     fault_estimate: np.ndarray  # (K, 4)
     loe_estimate: np.ndarray  # (K, 4)
-    gamma: np.ndarray  # (K, 4) truth
-    truth: dict[str, np.ndarray]
+    gamma: np.ndarray  # (K, 4) truth at the ticks
+    truth: dict[str, np.ndarray]  # the plant's truth log's columns at the ticks (row i: tick i)
     wall: float
+    vehicle: int | None = None  # the plant's [plant] vehicle_draw, where the flight set it (None: the scenario's)
+    trim: dict[str, Any] | None = None  # what the diagnoser learnt of the vehicle's trim (fd.Trim.summary)
+
+    @property
+    def label(self) -> str:
+        """How tables name the flight: its seed, and its drawn vehicle where one was set."""
+        return f"{self.seed}" if self.vehicle is None else f"{self.seed}/v{self.vehicle}"
 
 
 def fly(scenario: str, seed: int, overrides: dict[str, Any] | None = None, duration: float | None = None,
-        plant_overrides: dict[str, Any] | None = None) -> Flight:
-    """One seeded flight; ``overrides`` change the companion config, ``plant_overrides`` the plant's."""
+        plant_overrides: dict[str, Any] | None = None, vehicle: int | None = None) -> Flight:
+    """One seeded flight; ``overrides`` change the companion config, ``plant_overrides`` the plant's; ``vehicle``
+    the plant's drawn vehicle ([plant] vehicle_draw; the companion keeps the nominal model)."""
     from qfc.sim import simulate
 
     scn = load_scenario(scenario)
+    if vehicle is not None:
+        plant_overrides = merge(plant_overrides or {}, {"plant": {"vehicle_draw": int(vehicle)}})
     n = int(round((duration or scn.duration) / 0.002)) + 8
     out = {k: np.zeros((n, 4)) for k in ("residuals", "filtered", "fault_estimate", "loe_estimate")}
     alarms = np.zeros((n, 4), dtype=bool)
@@ -66,9 +76,16 @@ def fly(scenario: str, seed: int, overrides: dict[str, Any] | None = None, durat
     wall = time.perf_counter() - start
     if stack.diagnoser is None:
         raise ConfigError(f"{scn.source}: no [diagnoser] table: add one (type = \"reduced_ftsmo\")")
-    gamma = np.stack([truth[f"gamma{i}"] for i in range(1, 5)], axis=1)
-    return Flight(seed, t[:k], out["residuals"][:k], out["filtered"][:k], detected[:k], alarms[:k],
-                  out["fault_estimate"][:k], out["loe_estimate"][:k], gamma[:k], truth, wall)
+    # The truth log has a row per plant step, the diagnoser one per tick; over a link that loses frames there are
+    # fewer ticks than steps, so the truth is read at each tick's time (row i of every column: tick i).
+    t = t[:k]
+    rows = np.clip(np.searchsorted(truth["t"], t - 1e-4), 0, len(truth["t"]) - 1)  # stamps: whole us
+    at_ticks = {name: column[rows] for name, column in truth.items()}
+    gamma = np.stack([at_ticks[f"gamma{i}"] for i in range(1, 5)], axis=1)
+    trim = getattr(stack.diagnoser, "trim", None)
+    return Flight(seed, t, out["residuals"][:k], out["filtered"][:k], detected[:k], alarms[:k],
+                  out["fault_estimate"][:k], out["loe_estimate"][:k], gamma, at_ticks, wall, vehicle,
+                  trim.summary() if trim is not None and trim.enabled else None)
 
 
 def _fly_star(args: tuple) -> Flight:
@@ -76,21 +93,47 @@ def _fly_star(args: tuple) -> Flight:
 
 
 def fly_seeds(scenario: str, seeds: list[int], overrides: dict[str, Any] | None = None, jobs: int = 1,
-              duration: float | None = None, progress: bool = True) -> list[Flight]:
-    tasks = [(scenario, s, overrides, duration) for s in seeds]
+              duration: float | None = None, progress: bool = True,
+              vehicles: list[int] | None = None) -> list[Flight]:
+    """Seeded flights of ``scenario``; ``vehicles``: the drawn vehicle of each flight (as long as ``seeds``)."""
+    if vehicles is not None and len(vehicles) != len(seeds):
+        raise ValueError(f"{len(vehicles)} vehicles for {len(seeds)} seeds")
+    draws: list[int | None] = list(vehicles) if vehicles is not None else [None] * len(seeds)
+    tasks = [(scenario, s, overrides, duration, None, v) for s, v in zip(seeds, draws, strict=True)]
     flights: list[Flight] = []
+
+    def done(f: Flight) -> None:
+        flights.append(f)
+        if progress:
+            what = f"seed {f.seed}" + ("" if f.vehicle is None else f", vehicle {f.vehicle}")
+            trim = "" if not f.trim else "; trim " + trim_text(f.trim)
+            print(f"  {what}: {f.wall:.1f} s wall{trim}", flush=True)
+
     if jobs <= 1:
         for task in tasks:
-            flights.append(fly(*task))
-            if progress:
-                print(f"  seed {task[1]}: {flights[-1].wall:.1f} s wall", flush=True)
+            done(fly(*task))
         return flights
     with ProcessPoolExecutor(max_workers=jobs) as pool:
         for f in pool.map(_fly_star, tasks):
-            flights.append(f)
-            if progress:
-                print(f"  seed {f.seed}: {f.wall:.1f} s wall", flush=True)
+            done(f)
     return flights
+
+
+def trim_text(trim: dict[str, Any]) -> str:
+    """A learnt trim in one line: apparent LOE g_i per rotor, the fitted common rate, rotors out of range."""
+    g = " ".join(f"{x:+.3f}" for x in trim["g_fit"])
+    out = (f"; rotor {', '.join(str(r) for r in trim['out_of_range'])} outside +-{trim['limit']:g}: "
+           "a fault present from the start") if trim["out_of_range"] else ""
+    return f"g = [{g}], common loss {trim['common']:+.3f} ({trim['common_rate'] * 60:+.3f}/min){out}"
+
+
+def flight_plan(vehicles: list[int] | None, flights: int, seed0: int) -> tuple[list[int], list[int] | None]:
+    """Seeds (and drawn vehicles) of a campaign: ``flights`` seeds per vehicle, every flight its own seed
+    (vehicle j's k-th flight: seed seed0 + j flights + k); without vehicles seeds seed0 .. seed0 + flights - 1."""
+    if not vehicles:
+        return list(range(seed0, seed0 + flights)), None
+    seeds = [seed0 + j * flights + k for j in range(len(vehicles)) for k in range(flights)]
+    return seeds, [v for v in vehicles for _ in range(flights)]
 
 
 def _companion(scn: Scenario) -> dict[str, Any]:
@@ -118,10 +161,12 @@ def diagnoser_settings(scenario: str) -> tuple[dict[str, Any], str]:
 
 
 def calibrate(scenarios: str | list[str], flights: int, seed0: int, margin: float, out: Path | None, jobs: int = 1,
-              duration: float | None = None) -> int:
-    """Fly ``flights`` fault-free seeded flights of each scenario and write the bounds (41) and D (40) that cover
-    them all (several scenarios: e.g. the same flight under each mirrored disturbance set; they must fly the
-    same companion)."""
+              duration: float | None = None, vehicles: list[int] | None = None) -> int:
+    """Fly ``flights`` fault-free seeded flights of each scenario (of each drawn vehicle of ``vehicles``, the
+    plant's [plant] vehicle_draw; every flight its own seed) and write the bounds (41) and D (40) that cover them
+    all (several scenarios: e.g. the same flight under each mirrored disturbance set; they must fly the same
+    companion). With the diagnoser's ``trim`` the residuals measured are the trimmed ones (fd.Trim), from the
+    arming on."""
     names = [scenarios] if isinstance(scenarios, str) else list(scenarios)
     scns = [load_scenario(name) for name in names]
     for scn in scns:
@@ -139,31 +184,51 @@ def calibrate(scenarios: str | list[str], flights: int, seed0: int, margin: floa
         if not bounds_name:
             raise ConfigError(f"{scn.source} [diagnoser] bounds: missing; name the bounds file there or give --out")
         out = CONFIG_DIR / "diagnoser" / f"{Path(bounds_name).stem}.toml"
-    seeds = list(range(seed0, seed0 + flights))
+    seeds, draws = flight_plan(vehicles, flights, seed0)
     runs: list[Flight] = []
     for name, s in zip(names, scns, strict=True):
-        print(f"qfc calibrate: {s.name}, {flights} fault-free flights (seeds {seeds[0]}..{seeds[-1]}), "
-              f"{duration or s.duration:g} s each; residual monitor only (no bounds needed)", flush=True)
-        runs += fly_seeds(name, seeds, {"diagnoser": {"type": "residuals"}}, jobs, duration)
-    per_flight, lo, hi = observed_extremes(((f.t, f.filtered) for f in runs), settings["start_time"])
+        on = "" if draws is None else f" on drawn vehicles {vehicles_text(vehicles or [])} ({flights} each)"
+        print(f"qfc calibrate: {s.name}{on}, {len(seeds)} fault-free flights (seeds {seeds[0]}..{seeds[-1]}), "
+              f"{duration or s.duration:g} s each, profile {s.profile}; residual monitor only (no bounds needed)",
+              flush=True)
+        runs += fly_seeds(name, seeds, {"diagnoser": {"type": "residuals"}}, jobs, duration, vehicles=draws)
+    per_flight, lo, hi = observed_extremes(((f.t, f.filtered) for f in runs), arm_time(settings))
     bounds = widen(lo, hi, margin)
     command = f"qfc calibrate {' '.join(names)} --flights {flights} --seed0 {seed0} --margin {margin:g}"
+    if vehicles:
+        command += f" --vehicles {vehicles_text(vehicles)}"
     if duration is not None:
         command += f" --duration {duration:g}"
+    profiles = sorted({s.profile for s in scns})
     cal = Calibration(bounds, lo, hi, margin, settings, {
-        "command": command, "scenario": ", ".join(s.name for s in scns), "flights": flights * len(scns),
-        "seeds": seeds, "duration": duration or scn.duration,
+        "command": command, "scenario": ", ".join(s.name for s in scns), "flights": len(runs),
+        "seeds": sorted(set(seeds)), "duration": duration or scn.duration, "profile": ", ".join(profiles),
+        "vehicles": [f.vehicle for f in runs] if draws is not None else [],
+        "flight_seeds": [f.seed for f in runs] if draws is not None else [],
         "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}, flatten(companion))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(cal.to_toml())
-    print(f"\nextremes of mu(chi3) per flight (t >= {settings['start_time']:g} s), channels z, phi, theta, psi:")
+    print(f"\nextremes of mu(chi3) per flight (t >= {arm_time(settings):g} s), channels z, phi, theta, psi:")
     for f, (flo, fhi) in zip(runs, per_flight, strict=True):
-        print(f"  seed {f.seed:>5}: lower {_fmt(flo)}  upper {_fmt(fhi)}")
+        print(f"  seed {f.label:>8}: lower {_fmt(flo)}  upper {_fmt(fhi)}")
     print(f"\n{'':10}{'z':>10}{'phi':>10}{'theta':>10}{'psi':>10}")
     print(f"{'observed-':10}{_fmt(lo)}\n{'observed+':10}{_fmt(hi)}")
     print(f"{'lower(41)':10}{_fmt(bounds.lower)}\n{'upper(41)':10}{_fmt(bounds.upper)}\n{'D (40)':10}{_fmt(bounds.D)}")
     print(f"\nmargin {margin:g}: bounds = (1 + margin) x observed extremes; written to {out}")
     return 0
+
+
+def vehicles_text(vehicles: list[int]) -> str:
+    """A list of draws as the --vehicles option writes it: runs as A-B, the rest comma-separated."""
+    parts: list[str] = []
+    i = 0
+    while i < len(vehicles):
+        j = i
+        while j + 1 < len(vehicles) and vehicles[j + 1] == vehicles[j] + 1:
+            j += 1
+        parts.append(f"{vehicles[i]}-{vehicles[j]}" if j > i else f"{vehicles[i]}")
+        i = j + 1
+    return ",".join(parts)
 
 
 def _fmt(v: np.ndarray) -> str:

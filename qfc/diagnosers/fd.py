@@ -16,6 +16,29 @@
 Before ``start_time`` s after the first pose (take-off from the floor, observer convergence; a companion started
 in flight waits as long) nothing is raised.
 
+The vehicle's own trim (``trim = true``, :class:`Trim`). A real vehicle is not the model: a centre-of-mass offset, the
+healthy rotors' efficiency spread and a mass that is not the nominal one leave constant terms in the residuals (38)
+that (40) reads as faults (the lab profile's draw 3 looks like a 5-6 % loss on rotor 4 in a fault-free hover). Each of
+them scales with the thrust, as a loss of effectiveness does: the delivered thrust of rotor i is (1 - g_i) T_i. The
+diagnoser learns g = (g_1..g_4) in flight, between ``trim_start`` and ``trim_end`` s after the first pose (after the
+take-off, before it arms): per tick the force that (45) would identify with no disturbance, y = M^-1 zeta^-1 (-chi3)
+(the fault of (38) with d = 0), least-squares fitted by y_i = (g_i + c (t - t_end)) T_i, c the rate of a loss common
+to the four rotors (a battery that sags). From then on the residuals are taken from the trimmed model,
+
+    chi3 - chi3_trim,   chi3_trim = -zeta(chi1) M ((g + g_c(t)) o T)                          ((38) with f = g o T)
+
+so that detection (40), isolation (Algorithms 1-2) and identification (45) act on the change from the vehicle's own
+trim, and gamma_hat_i = f_hat_i / ((1 - g_i - g_c) T_i) (an LOE of the rotor's own healthy thrust). A g_i outside
++-``trim_limit`` is not a healthy rotor's (the budget is in read_settings): that rotor keeps the nominal model (its
+g_i is a fault present from the start; diagnosed from the arming on) and ``trim_out_of_range`` says so.
+g_c(t) is a loss common to all four rotors (battery sag: -5 %/min in the lab profile's model, i.e. a -0.0085 m/s^2/s
+drift of chi_z), which no fault-free window can extrapolate over a 100 s flight: a second-order tracker (level and
+rate, time constant ``drift_time``) follows the common part of chi_z that the isolated faults do not explain,
+chi_z + (c_phi c_theta / m) sum f_hat (45), while nothing is detected or every detected fault is isolated, and
+extrapolates its rate otherwise. Only the loss common to all four rotors is tracked: one rotor's fault also moves
+chi_phi or chi_theta and chi_psi, which are never tracked. The diagnoser arms at max(start_time, trim_end + window)
+(the moving average then holds trimmed residuals only).
+
 ``residuals`` (:class:`ResidualMonitor`): steps 1-2 only, with no bounds; ``qfc calibrate`` flies it to
 measure the bounds (41).
 """
@@ -37,23 +60,45 @@ from qfc.diagnosers.isolation import (
     sigma_kernel,
     worst_case,
 )
-from qfc.diagnosers.reduced_ftsmo import ReducedFTSMO
+from qfc.diagnosers.reduced_ftsmo import ReducedFTSMO, _zeta_into
 from qfc.diagnosers.testfunction import MovingAverage, Persistence, Trend, average_step, persistence_step, trend_step
 from qfc.jit import kernel
 from qfc.messages import Diagnosis, Measurement, StateEstimate
-from qfc.model import QBall2Params
+from qfc.model import QBall2Params, mixer_matrix
 from qfc.observers.hosm import DISCRETIZATIONS, LEVANT_RECURSIVE
 from qfc.registry import register
 
 KEYS = {"type", "bounds", "delta", "recursive_coefficients", "discretization", "window", "persistence",
-        "start_time", "min_thrust", "isolation_test", "trend_horizon", "model_uncertainty"}
+        "start_time", "min_thrust", "isolation_test", "trend_horizon", "model_uncertainty", "trim", "trim_start",
+        "trim_end", "trim_limit", "drift_time", "bridge_gaps", "identification", "track_faults"}
+IDENTIFICATIONS = ("thesis", "centre")
 
 
 def read_settings(s: Section) -> dict[str, Any]:
     s.check_known(KEYS)
     if any(d <= 0 for d in s.vector("delta", 4, [10.0] * 4)):
         raise ConfigError(f"{s.where} delta: must be > 0 (one value, or one per channel z, phi, theta, psi)")
+    trim = s.boolean("trim", False)
+    trim_start = s.number("trim_start", 4.0, lo=0.0)
+    trim_end = s.number("trim_end", 13.0, lo=0.0)
+    if trim and trim_end <= trim_start:
+        raise ConfigError(f"{s.where} trim_end: {trim_end:g} must be after trim_start ({trim_start:g})")
     return {
+        # The vehicle's trim (module docstring, class Trim): learnt from trim_start to trim_end s after the first
+        # pose (s); trim_limit: the largest |g_i| (apparent LOE, fraction of the thrust) a healthy rotor may have:
+        # rotor efficiency spread 3 % + the mass tolerance 5 % (common to the four) + a centre-of-mass offset of
+        # 3 mm (m g c / (2 L T_hover) = 3.0 % on each rotor of its pair), the tolerances of configs/sitl/lab.toml's
+        # [vehicle_spread], stacked: 11 %, plus 1 % for the fit's noise; drift_time: time constant (s) of the
+        # common-loss tracker (0: none).
+        # Gaps in the poses (a lossy link) up to bridge_gaps s are bridged by the residual observer's model
+        # (ReducedFTSMO.predict) instead of one Euler step of (37) over the gap or, past 10 periods, a restart
+        # (qfc.observers.reacquire) whose slow yaw channel re-converges for seconds; 0: off (as before).
+        "bridge_gaps": s.number("bridge_gaps", 0.0, lo=0.0),
+        "trim": trim,
+        "trim_start": trim_start,
+        "trim_end": trim_end,
+        "trim_limit": s.number("trim_limit", 0.12, lo=0.0, lo_open=True, hi=0.5),
+        "drift_time": s.number("drift_time", 10.0, lo=0.0),
         "delta": s.vector("delta", 4, [10.0] * 4, lo=0.0),
         "recursive_coefficients": s.vector("recursive_coefficients", 3, LEVANT_RECURSIVE, lo=0.0),
         "discretization": s.string("discretization", "euler", choices=DISCRETIZATIONS),
@@ -67,11 +112,122 @@ def read_settings(s: Section) -> dict[str, Any]:
         "model_uncertainty": s.number("model_uncertainty", 0.06, lo=0.0, hi=0.5),
         "min_thrust": s.number("min_thrust", 0.2, lo=0.0, lo_open=True),
         "isolation_test": s.string("isolation_test", "worst_case", choices=ISOLATION_TESTS),
+        # The disturbance (45) takes: "thesis" sigma (42) (the bound in the residual's direction: the fault at
+        # least this large, error up to the bounds' width (46)); "centre" the centre of the bounds (41),
+        # (d_lower + d_upper) / 2, the estimate whose worst-case error over the admissible disturbances is the
+        # smallest (half the bounds' width per channel).
+        "identification": s.string("identification", "thesis", choices=IDENTIFICATIONS),
+        # The common-loss tracker (class Trim) also runs while every detected fault is isolated (their part of
+        # chi_z explained by f_hat (45)); false: only while nothing is detected, extrapolating its rate otherwise.
+        "track_faults": s.boolean("track_faults", False),
     }
 
 
+def arm_time(settings: dict[str, Any]) -> float:
+    """Seconds after the first pose from which the diagnoser decides (and calibration measures): ``start_time``,
+    and with ``trim`` not before the trim is learnt and the moving average holds trimmed residuals only."""
+    if settings.get("trim", False):
+        return max(settings["start_time"], settings["trim_end"] + settings["window"])
+    return settings["start_time"]
+
+
+class Trim:
+    """The vehicle's own trim, learnt in flight (module docstring): per-rotor apparent LOEs g (N, 4) fitted over
+    the trim window, and a tracked loss g_c (N,) common to the four rotors (battery sag).
+
+    Every array has the leading vehicle axis. Before the window ends nothing is subtracted; ``learnt`` says when
+    g holds. ``g_fit`` is the fit itself, ``g`` what is subtracted (0 where ``out_of_range``)."""
+
+    def __init__(self, params: QBall2Params, n_vehicles: int, settings: dict[str, Any]):
+        self.p = params
+        self.enabled = bool(settings.get("trim", False))
+        self.start, self.end = settings.get("trim_start", 0.0), settings.get("trim_end", 0.0)
+        self.track_from = self.end + settings["window"]  # the moving average holds trimmed residuals from here
+        self.limit = settings.get("trim_limit", 0.12)
+        tau = settings.get("drift_time", 0.0)
+        # Critically damped level-and-rate tracker: a ramp (the battery's steady sag) is followed without lag.
+        self.k1, self.k2 = (2.0 / tau, 1.0 / tau ** 2) if tau > 0 else (0.0, 0.0)
+        self._M = mixer_matrix(params)
+        self.normal = np.zeros((n_vehicles, 5, 5))  # normal equations of the window's least squares
+        self.rhs = np.zeros((n_vehicles, 5))
+        self.samples = 0
+        self.learnt = False
+        self.g_fit = np.zeros((n_vehicles, 4))
+        self.g = np.zeros((n_vehicles, 4))
+        self.out_of_range = np.zeros((n_vehicles, 4), dtype=bool)
+        self.rate_fit = np.zeros(n_vehicles)  # c of the window's fit, 1/s
+        self.common = np.zeros(n_vehicles)  # g_c: tracked loss common to the four rotors (fraction of thrust)
+        self.common_rate = np.zeros(n_vehicles)  # its rate, 1/s
+
+    def learn(self, elapsed: float, chi3: np.ndarray, eta1: np.ndarray, thrust: np.ndarray) -> None:
+        """One tick of the trim window: accumulate the least squares y_i = (g_i + c (t - t_end)) T_i with
+        y = M^-1 zeta^-1 (-chi3) ((45) with sigma = 0); at its end solve it."""
+        if not self.enabled or self.learnt or elapsed < self.start:
+            return
+        if elapsed >= self.end:
+            self._solve()
+            return
+        cc = np.cos(eta1[:, 0]) * np.cos(eta1[:, 1])
+        y = -np.einsum("nij,nj->ni", iso.identification_matrix(self.p, cc), chi3)
+        tau = elapsed - self.end
+        T2 = thrust * thrust
+        idx = np.arange(4)
+        self.normal[:, idx, idx] += T2
+        self.normal[:, idx, 4] += tau * T2
+        self.normal[:, 4, idx] += tau * T2
+        self.normal[:, 4, 4] += tau * tau * T2.sum(axis=1)
+        self.rhs[:, :4] += thrust * y
+        self.rhs[:, 4] += tau * (thrust * y).sum(axis=1)
+        self.samples += 1
+
+    def _solve(self) -> None:
+        self.learnt = True
+        if self.samples < 10:  # no window flown (a companion started after it): nothing learnt, nominal model
+            return
+        ridge = 1e-9 * np.eye(5)
+        x = np.linalg.solve(self.normal + ridge * np.maximum(1.0, self.normal[:, :1, :1]), self.rhs[..., None])[..., 0]
+        self.g_fit = x[:, :4]
+        self.rate_fit = x[:, 4]
+        self.out_of_range = np.abs(self.g_fit) > self.limit
+        self.g = np.where(self.out_of_range, 0.0, self.g_fit)
+        self.common_rate = self.rate_fit.copy()
+
+    def apply(self, chi3: np.ndarray, eta1: np.ndarray, thrust: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(chi3 - chi3_trim, (1 - g - g_c) T): the residuals and the thrusts of the trimmed model."""
+        if not self.learnt:
+            return chi3, thrust
+        loss = self.g + self.common[:, None]
+        delivered = loss * thrust
+        zeta = np.empty_like(chi3)
+        _zeta_into(np.ascontiguousarray(eta1, dtype=float), self.p.mass, self.p.J_inv, zeta)
+        return chi3 + zeta * (delivered @ self._M.T), thrust - delivered
+
+    def track(self, elapsed: float, dt: float, mu_z: np.ndarray, explained: np.ndarray, thrust_sum: np.ndarray,
+              eta1: np.ndarray, run: np.ndarray) -> None:
+        """One tick of the common-loss tracker on the common part of mu(chi_z) that ``explained`` (the isolated
+        faults' sum f_hat (45), N) leaves, e = -(m mu_z / (c_phi c_theta) + sum f_hat) / sum T; where ``run`` is
+        False (N,) the rate is extrapolated."""
+        if not self.learnt or self.k1 == 0.0:
+            return
+        if elapsed < self.track_from:
+            self.common += dt * self.common_rate
+            return
+        cc = np.cos(eta1[:, 0]) * np.cos(eta1[:, 1])
+        ok = run & (thrust_sum > 1e-3)
+        e = np.where(ok, -(self.p.mass * mu_z / cc + explained) / np.maximum(thrust_sum, 1e-3), 0.0)
+        self.common += dt * (self.common_rate + self.k1 * e)
+        self.common_rate += dt * self.k2 * e
+
+    def summary(self, v: int = 0) -> dict[str, Any]:
+        """What vehicle ``v`` learnt: g fitted and used, the common loss and rate now, the rotors out of range."""
+        return {"learnt": self.learnt, "g_fit": self.g_fit[v].tolist(), "g": self.g[v].tolist(),
+                "rate_fit": float(self.rate_fit[v]), "common": float(self.common[v]),
+                "common_rate": float(self.common_rate[v]),
+                "out_of_range": [i + 1 for i in range(4) if self.out_of_range[v, i]], "limit": self.limit}
+
+
 class ResidualMonitor:
-    """Residuals (38) and their test function, no decisions."""
+    """Residuals (38) and their test function, no decisions (with ``trim``: of the trimmed model)."""
 
     def __init__(self, params: QBall2Params, n_vehicles: int, dt: float, settings: dict[str, Any]):
         self.p = params
@@ -83,7 +239,14 @@ class ResidualMonitor:
         self.residual_average = MovingAverage(n_vehicles, 4, window)
         self.thrust_average = MovingAverage(n_vehicles, 4, window)
         self.start_time = settings["start_time"]
+        self.arm_time = arm_time(settings)
+        self.trim = Trim(params, n_vehicles, settings)
         self.first_t: float | None = None  # sim time of the first pose seen: start_time counts from it
+        self.dt_nominal = dt
+        self.bridge_gaps = settings.get("bridge_gaps", 0.0)
+        self.last_t: float | None = None
+        self._reacquire_samples = 0  # a restart asked for by the loop, done (or bridged) at the next step
+        self._gap = dt  # time since the previous pose
 
     @classmethod
     def from_config(cls, s: Section, params: QBall2Params, n: int, dt: float) -> ResidualMonitor:
@@ -91,13 +254,47 @@ class ResidualMonitor:
 
     def reacquire(self, samples: int) -> None:
         """After a gap in the poses: the residual observer starts again from the measurements, its residuals
-        (38) held over the window (qfc.observers.reacquire)."""
-        self.observer.hosm.reacquire(samples)
+        (38) held over the window (qfc.observers.reacquire); with ``bridge_gaps`` a gap up to that long is
+        bridged by the model instead (decided at the next step, which knows the gap)."""
+        if self.bridge_gaps > 0.0:
+            self._reacquire_samples = samples
+        else:
+            self.observer.hosm.reacquire(samples)
+
+    def _observe(self, meas: Measurement, thrust: np.ndarray, dt: float) -> np.ndarray:
+        """One step of the residual observer (37) on this pose: chi3 (38), (N, 4)."""
+        gap = dt if self.last_t is None else meas.t - self.last_t
+        self.last_t = meas.t
+        self._gap = gap
+        step = self.dt_nominal
+        if self.bridge_gaps > 0.0:
+            if self._reacquire_samples and gap > self.bridge_gaps:
+                self.observer.hosm.reacquire(self._reacquire_samples)
+            elif 1.5 * step < gap <= self.bridge_gaps:
+                self.observer.predict(gap - step, thrust, step)
+                dt = step
+            self._reacquire_samples = 0
+        return self.observer.step(meas.position, meas.eta1, thrust, dt).copy()
+
+    def _trimmed(self, meas: Measurement, thrust: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """The residuals (38) of this tick and the thrusts, of the trimmed model once the trim is learnt, and the
+        time since the first pose."""
+        thrust = np.ascontiguousarray(thrust, dtype=float)
+        chi3 = self._observe(meas, thrust, dt)
+        if self.first_t is None:
+            self.first_t = meas.t
+        elapsed = meas.t - self.first_t
+        self.trim.learn(elapsed, chi3, meas.eta1, thrust)
+        chi3, thrust = self.trim.apply(chi3, meas.eta1, thrust)
+        return np.ascontiguousarray(chi3), np.ascontiguousarray(thrust), elapsed
 
     def residuals(self, meas: Measurement, thrust: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        chi3 = self.observer.step(meas.position, meas.eta1, thrust, dt).copy()
+        chi3, thrust, elapsed = self._trimmed(meas, thrust, dt)
         self.thrust_average.step(thrust)
-        return chi3, self.residual_average.step(chi3).copy()
+        mu = self.residual_average.step(chi3).copy()
+        self.trim.track(elapsed, dt, mu[:, 0], np.zeros(self.n), self.thrust_average.value.sum(axis=1), meas.eta1,
+                        np.ones(self.n, dtype=bool))  # no decisions: every tick is fault-free for the tracker
+        return chi3, mu
 
     def step(self, meas: Measurement, est: StateEstimate, expected_thrust: np.ndarray, dt: float) -> Diagnosis:
         chi3, mu = self.residuals(meas, expected_thrust, dt)
@@ -128,6 +325,8 @@ class FaultDiagnoser(ResidualMonitor):
         self.min_thrust = settings["min_thrust"]
         self.isolation_test = settings["isolation_test"]
         self.loe_estimate = np.zeros((n_vehicles, 4))
+        self.track_faults = bool(settings.get("track_faults", False))
+        self.centre_identification = settings.get("identification", "thesis") == "centre"
         self._no_trend = Trend(n_vehicles, 4, 1)  # the kernel's stand-in where no trend is taken
         self._trend_state = self.trend if self.trend is not None else self._no_trend
         self._constants = self._pack_constants()
@@ -160,31 +359,41 @@ class FaultDiagnoser(ResidualMonitor):
                 "missed faults are possible; recalibrate (`qfc calibrate`) with this companion"]
 
     def step(self, meas: Measurement, est: StateEstimate, expected_thrust: np.ndarray, dt: float) -> Diagnosis:
-        thrust = np.ascontiguousarray(expected_thrust, dtype=float)
-        chi3 = self.observer.step(meas.position, meas.eta1, thrust, dt).copy()
-        if self.first_t is None:
-            self.first_t = meas.t
+        chi3, thrust, elapsed = self._trimmed(meas, expected_thrust, dt)
         # A companion started in flight (restarted) waits start_time too: its observers start from that pose.
-        active = meas.t - self.first_t >= self.start_time
+        active = elapsed >= self.arm_time
         n = self.n
         outputs = (np.empty((n, 4)), np.empty(n, dtype=np.bool_), np.empty((n, 4), dtype=np.bool_),
                    np.empty((n, 4)), np.empty((n, 4)))
         average, thrust_average, trend = self.residual_average, self.thrust_average, self._trend_state
-        _diagnose(chi3, thrust, np.ascontiguousarray(meas.eta1, dtype=float), active, self._constants,
+        # The persistence rule counts time: a pose after a gap the observer bridged counts the gap's periods
+        # (testfunction.py), so 100 samples stay 0.2 s on a link that drops frames.
+        bridged = self.bridge_gaps > 0.0 and self._gap <= self.bridge_gaps
+        periods = max(1, int(round(self._gap / self.dt_nominal))) if bridged else 1
+        _diagnose(chi3, thrust, np.ascontiguousarray(meas.eta1, dtype=float), active, periods, self._constants,
                   self.isolation_test == "worst_case", trend is not self._no_trend, self.min_thrust,
-                  self.model_uncertainty, average.buffer, average.total, average.samples, average.value,
+                  self.model_uncertainty, self.centre_identification, average.buffer, average.total,
+                  average.samples, average.value,
                   thrust_average.buffer, thrust_average.total, thrust_average.samples, thrust_average.value,
                   trend.buffer, trend.received, trend.change, self.detection.samples, self.detection.output,
                   self.detection.count, self.alarms.output, self.alarms.count, self.loe_estimate, *outputs)
         mu, detected, alarms, f_hat, loe = outputs
+        if self.trim.learnt:
+            # The common-loss tracker runs while nothing is detected, or every detected fault is isolated (its
+            # part of chi_z is then explained by f_hat); during a detection that names no rotor it extrapolates.
+            quiet = ~detected & ~np.any(np.abs(mu) > self.D, axis=1)
+            run = quiet | (detected & np.any(alarms, axis=1)) if self.track_faults else quiet
+            self.trim.track(elapsed, dt, mu[:, 0], f_hat.sum(axis=1), thrust_average.value.sum(axis=1), meas.eta1,
+                            run)
         return Diagnosis(chi3, mu, detected, alarms, f_hat, loe)
 
 
 @kernel
-def _diagnose(chi3, thrust, eta1, active, constants, worst_case_tests, with_trend, min_thrust, model_uncertainty,
-              average_buffer, average_total, average_samples, mu_state, thrust_buffer, thrust_total, thrust_samples,
-              thrust_mean, trend_buffer, trend_received, trend, persistence, detection, detection_count, alarms,
-              alarm_count, loe_estimate, mu, detected, alarms_out, f_hat, loe):  # pragma: no cover - compiled
+def _diagnose(chi3, thrust, eta1, active, periods, constants, worst_case_tests, with_trend, min_thrust,
+              model_uncertainty, centre_identification, average_buffer, average_total, average_samples, mu_state,
+              thrust_buffer, thrust_total, thrust_samples, thrust_mean, trend_buffer, trend_received, trend,
+              persistence, detection, detection_count, alarms, alarm_count, loe_estimate, mu, detected, alarms_out,
+              f_hat, loe):  # pragma: no cover - compiled
     """Steps 2-4 of the module docstring on the residuals ``chi3`` (N, 4) of this tick (one compiled call, for
     the tick's cost at N = 1): the moving averages of the residuals and the thrusts, the trend, detection (40),
     sigma (42), rho and lambda (43) or their worst-case form, Algorithms 1-2, the persistence rule and the
@@ -228,10 +437,16 @@ def _diagnose(chi3, thrust, eta1, active, constants, worst_case_tests, with_tren
         detected_now[v, 0] = exceeded and active
         for c in range(4):
             alarms_now[v, c] = alarms_now[v, c] and detected_now[v, 0]
-    persistence_step(detected_now, persistence, detection, detection_count)
-    persistence_step(alarms_now, persistence, alarms, alarm_count)
+    persistence_step(detected_now, persistence, detection, detection_count, periods)
+    persistence_step(alarms_now, persistence, alarms, alarm_count, periods)
     # (45): rho_i of (43) is row i of M^-1 zeta^-1 (sigma - mu) (tests/test_fd_isolation.py checks
-    # iso.identify against it), so f_hat = A rho without forming the matrix every tick.
+    # iso.identify against it), so f_hat = A rho without forming the matrix every tick; "centre": the same with
+    # sigma = (d_lower + d_upper) / 2.
+    if centre_identification:
+        for v in range(n):
+            for c in range(4):
+                sig[v, c] = 0.5 * (lower[c] + upper[c])
+        rho_lambda_kernel(mu, sig, D, cc, mass, Jx, Jy, Jz, L, K_tau, rho, lam)
     for v in range(n):
         detected[v] = detection[v, 0]
         for i in range(4):

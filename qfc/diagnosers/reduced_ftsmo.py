@@ -98,6 +98,28 @@ class ReducedFTSMO:
         self.hosm.step(chi1, u, dt)
         return self.hosm.z3
 
+    def predict(self, span: float, thrust: np.ndarray, step: float) -> None:
+        """Move the estimates on by ``span`` s without a measurement (a gap in the poses): the model (36b) alone,
+        chi1_hat' = chi2_hat, chi2_hat' = zeta(chi1_hat) M T + theta(chi2_hat) + chi3_hat, chi3_hat held (no
+        output error, so (37)'s correction terms are zero), in sub-steps no longer than ``step``. The next
+        measurement then corrects them as after one period, instead of one Euler step of (37) over the whole gap
+        (its correction gains applied for the gap's length) or a restart (qfc.observers.reacquire)."""
+        if span <= 0.0 or not self.hosm.initialized:
+            return
+        p = self.p
+        n_sub = max(1, int(np.ceil(span / step - 1e-9)))
+        h = span / n_sub
+        thrust = np.ascontiguousarray(thrust, dtype=float)
+        u, zeta = self._u, self._zeta
+        z1, z2, z3 = self.hosm.z1.copy(), self.hosm.z2.copy(), self.hosm.z3
+        for _ in range(n_sub):
+            channel_model(np.ascontiguousarray(z1[:, 1:]), z2, thrust, self._M, p.mass, p.J_inv, p.Xi, self._damping,
+                          p.g, zeta, u)
+            a = u + z3
+            z1 += h * z2 + 0.5 * h * h * a
+            z2 += h * a
+        self.hosm.z1, self.hosm.z2 = z1, z2
+
     @property
     def residuals(self) -> np.ndarray:
         return self.hosm.z3

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from qfc.diagnosers.bounds import Calibration, load_calibration
-from qfc.diagnosers.campaign import Flight, diagnoser_settings, fly_seeds
+from qfc.diagnosers.campaign import Flight, diagnoser_settings, flight_plan, fly_seeds, trim_text, vehicles_text
 from qfc.diagnosers.isolation import identification_matrix
 from qfc.diagnosers.reduced_ftsmo import CHANNELS
 from qfc.metrics import rms_index
@@ -108,22 +108,40 @@ def detectability(f: Flight, D: np.ndarray) -> list[dict]:
 
 
 def report_fd(scenario: str, seeds: list[int], duration: float | None = None, jobs: int = 1,
-              out: Path | bool | None = True) -> int:
+              out: Path | bool | None = True, vehicles: list[int] | None = None) -> int:
+    """Fly and score ``scenario``: the seeds ``seeds``, or with ``vehicles`` (drawn vehicles, the plant's
+    [plant] vehicle_draw) len(seeds) seeds per vehicle, every flight its own seed from seeds[0] on."""
     scn = load_scenario(scenario)
     settings, bounds_name = diagnoser_settings(scenario)
     cal = load_calibration(bounds_name, f"{scn.source} [diagnoser]")
-    print(f"qfc report fd: {scn.name} ({scn.description})\n  {len(seeds)} seeds {seeds[0]}..{seeds[-1]}, "
+    draws = None
+    if vehicles:
+        seeds, draws = flight_plan(vehicles, len(seeds), seeds[0])
+    on = "" if draws is None else f" on drawn vehicles {vehicles_text(vehicles or [])}"
+    print(f"qfc report fd: {scn.name} ({scn.description})\n  {len(seeds)} flights{on}, seeds {seeds[0]}..{seeds[-1]}, "
           f"{duration or scn.duration:g} s, profile {scn.profile}\n{settings_text(settings, cal)}", flush=True)
-    flights = fly_seeds(scenario, seeds, None, jobs, duration)
+    cal_vehicles = sorted(set(cal.provenance.get("vehicles", [])))
+    if cal_vehicles or draws is not None:
+        shared = sorted(set(cal_vehicles) & set(draws or []))
+        calibrated = f"vehicles {vehicles_text(cal_vehicles)}" if cal_vehicles else "no drawn vehicle"
+        print(f"  bounds calibrated on {calibrated} (profile {cal.provenance.get('profile') or '?'}); tested on "
+              f"{'vehicles ' + vehicles_text(sorted(set(draws))) if draws else 'the scenario vehicle'}; shared: "
+              f"{vehicles_text(shared) if shared else 'none'}", flush=True)
+    flights = fly_seeds(scenario, seeds, None, jobs, duration, vehicles=draws)
     return report_flights(scn.name, flights, settings, cal, out)
 
 
 def settings_text(settings: dict, cal: Calibration) -> str:
     """The diagnoser settings and bounds a report was made with, as two indented lines."""
+    trim = ""
+    if settings.get("trim"):
+        trim = (f"\n  trim learnt {settings['trim_start']:g}-{settings['trim_end']:g} s (|g_i| <= "
+                f"{settings['trim_limit']:g}), common-loss tracker {settings['drift_time']:g} s; armed from "
+                f"{max(settings['start_time'], settings['trim_end'] + settings['window']):g} s")
     return (f"  bounds {cal.provenance['source']} (margin {cal.margin:g}); window {settings['window']:g} s, "
             f"persistence {settings['persistence']} samples, start {settings['start_time']:g} s\n"
             f"  delta {settings['delta']}, isolation test {settings['isolation_test']}, trend horizon "
-            f"{settings['trend_horizon']:g} s, model uncertainty {settings['model_uncertainty']:g}")
+            f"{settings['trend_horizon']:g} s, model uncertainty {settings['model_uncertainty']:g}{trim}")
 
 
 def report_flights(name: str, flights: list[Flight], settings: dict, cal: Calibration,
@@ -134,42 +152,53 @@ def report_flights(name: str, flights: list[Flight], settings: dict, cal: Calibr
 
     print("\nFault onsets: delay after onset (s) of the detection flag (40) rising ('on' = already up) and of "
           "the rotor's alarm A_i")
-    print(f"{'seed':>6}{'rotor':>6}{'onset':>8}{'gamma':>7}{'detect':>9}{'isolate':>9}")
+    print(f"{'seed':>9}{'rotor':>6}{'onset':>8}{'gamma':>7}{'detect':>9}{'isolate':>9}")
     iso_delays: dict[tuple[int, float], list[float | None]] = {}
     for f, sc in zip(flights, scores, strict=True):
         for o in sc["onsets"]:
             det = "on" if o["detect_was_on"] else _s(o["detect"])
-            print(f"{f.seed:>6}{o['rotor']:>6}{o['at']:>8.2f}{o['gamma']:>7.2f}{det:>9}{_s(o['isolate']):>9}")
+            print(f"{f.label:>9}{o['rotor']:>6}{o['at']:>8.2f}{o['gamma']:>7.2f}{det:>9}{_s(o['isolate']):>9}")
             iso_delays.setdefault((o["rotor"], o["at"]), []).append(o["isolate"])
     ends: dict[tuple[int, float], list[float | None]] = {}
     if any(sc["ends"] for sc in scores):
         print("\nFault ends: delay (s) of A_i falling after the fault ends")
-        print(f"{'seed':>6}{'rotor':>6}{'end':>8}{'A_i off':>9}")
+        print(f"{'seed':>9}{'rotor':>6}{'end':>8}{'A_i off':>9}")
         for f, sc in zip(flights, scores, strict=True):
             for e in sc["ends"]:
-                print(f"{f.seed:>6}{e['rotor']:>6}{e['at']:>8.2f}{_s(e['off']):>9}")
+                print(f"{f.label:>9}{e['rotor']:>6}{e['at']:>8.2f}{_s(e['off']):>9}")
                 ends.setdefault((e["rotor"], e["at"]), []).append(e["off"])
 
     print("\nAlarm windows per rotor [on, off) against the truth")
     for f, sc in zip(flights, scores, strict=True):
         for i in range(4):
             if sc["alarm_windows"][i] or sc["truth_windows"][i]:
-                print(f"  seed {f.seed:>4} rotor {i + 1}: truth {_windows_text(sc['truth_windows'][i]):<28} "
+                print(f"  seed {f.label:>8} rotor {i + 1}: truth {_windows_text(sc['truth_windows'][i]):<28} "
                       f"alarm {_windows_text(sc['alarm_windows'][i])}")
     n_false = sum(len(sc["false_alarms"]) for sc in scores)
     n_drop = sum(len(sc["dropouts"]) for sc in scores)
     n_fdet = sum(len(sc["false_detections"]) for sc in scores)
     print(f"\nFalse alarms (A_i rising while gamma_i = 0): {n_false} over {len(flights)} flights"
-          + (": " + ", ".join(f"seed {f.seed} rotor {r} at {x:.2f} s" for f, sc in zip(flights, scores, strict=True)
+          + (": " + ", ".join(f"seed {f.label} rotor {r} at {x:.2f} s" for f, sc in zip(flights, scores, strict=True)
                               for r, x in sc["false_alarms"]) if n_false else ""))
     print(f"Dropouts (A_i falling while gamma_i > 0): {n_drop}"
-          + (": " + ", ".join(f"seed {f.seed} rotor {r} at {x:.2f} s" for f, sc in zip(flights, scores, strict=True)
+          + (": " + ", ".join(f"seed {f.label} rotor {r} at {x:.2f} s" for f, sc in zip(flights, scores, strict=True)
                               for r, x in sc["dropouts"]) if n_drop else ""))
-    print(f"False detections (flag (40) rising with every gamma_i = 0): {n_fdet}")
+    print(f"False detections (flag (40) rising with every gamma_i = 0): {n_fdet}"
+          + (": " + ", ".join(f"seed {f.label} at {x:.2f} s" for f, sc in zip(flights, scores, strict=True)
+                              for x in sc["false_detections"]) if n_fdet else ""))
+
+    trims = [f for f in flights if f.trim]
+    if trims:
+        print("\nTrim learnt in flight (apparent LOE g_i per rotor, fit over the trim window), and the common loss "
+              "tracked at the end (battery sag)")
+        for f in trims:
+            print(f"  seed {f.label:>8}: {trim_text(f.trim)}")
+        n_out = sum(bool(f.trim["out_of_range"]) for f in trims)
+        print(f"  trims outside +-{trims[0].trim['limit']:g} (a fault present from the start): {n_out} of {len(trims)}")
 
     det = detectability(flights[0], D)
     if det:
-        print(f"\nDetectability (39) (seed {flights[0].seed}, means over each fault window): ||f|| vs "
+        print(f"\nDetectability (39) (seed {flights[0].label}, means over each fault window): ||f|| vs "
               "2||M^-1 zeta^-1 D||, and max_n |(zeta M f)_n| / D_n (> 1: the fault alone leaves the bounds)")
         for d in det:
             print(f"  rotor {d['rotor']} from {d['at']:.2f} s: ||f|| = {d['f']:.3f} N, (39) bound {d['bound39']:.3f} N "
@@ -209,13 +238,18 @@ def report_flights(name: str, flights: list[Flight], settings: dict, cal: Calibr
 
 
 def identification_table(flights: list[Flight]) -> list[dict]:
+    """Table 7's rows. Each flight's e_RMS (48) is taken on its own ticks and then read on the first flight's
+    (a link that drops frames gives every flight other ticks; (20) averages at equal times)."""
     t = flights[0].t
-    n = min(len(f.t) for f in flights)
+    n = len(t)
+    end_t = min(float(f.t[-1]) for f in flights)
+    n = int(np.searchsorted(t, end_t, side="right"))
     rows = []
     for i in range(4):
         for start, end in windows(t[:n], flights[0].gamma[:n, i] > 0):
             m = (t[:n] >= start) & (t[:n] < (end if end is not None else np.inf))
-            e_rms = np.array([rms_index(f.t[:n], f.gamma[:n, i] - f.loe_estimate[:n, i], 1.0) for f in flights])
+            e_rms = np.array([np.interp(t[:n], f.t, rms_index(f.t, f.gamma[:, i] - f.loe_estimate[:, i], 1.0))
+                              for f in flights])
             mean_curve = e_rms.mean(axis=0)[m]
             gamma = float(np.median(flights[0].gamma[:n, i][m]))
             rows.append({"rotor": i + 1, "window": f"[{start:.0f},{'end' if end is None else f'{end:.0f}'})",

@@ -6,7 +6,9 @@ Test function (moving average over the trailing window DeltaT, Ch. 3.8 after [45
 
 on samples: the mean of the last ``window`` samples (of the samples so far while fewer have arrived).
 Persistence: an output (the detection flag, an alarm A_i) changes only after the condition that asks for
-the change has held for ``samples`` consecutive samples (100 samples = 0.2 s in the thesis).
+the change has held for ``samples`` consecutive samples (100 samples = 0.2 s in the thesis); a sample after a gap
+in the poses counts the periods of the gap (the condition is taken to have held over it), so the rule keeps its
+0.2 s where the link drops frames.
 Trend: how much the filtered residuals moved over a short horizon, for the isolation test.
 
 Each class keeps its state in arrays and steps it with a compiled kernel (qfc.jit), which the diagnoser's own
@@ -82,19 +84,23 @@ class Persistence:
         self.output = np.zeros((n_vehicles, channels), dtype=np.bool_)
         self.count = np.zeros((n_vehicles, channels), dtype=np.int64)
 
-    def step(self, condition: np.ndarray) -> np.ndarray:
-        persistence_step(np.ascontiguousarray(condition, dtype=np.bool_), self.samples, self.output, self.count)
+    def step(self, condition: np.ndarray, periods: int = 1) -> np.ndarray:
+        """One sample; ``periods``: the nominal sample periods it stands for (a sample after a gap in the poses
+        counts the gap, so that ``samples`` keeps meaning a time, 100 samples = 0.2 s, on a lossy link)."""
+        persistence_step(np.ascontiguousarray(condition, dtype=np.bool_), self.samples, self.output, self.count,
+                         int(periods))
         return self.output
 
 
 @kernel
-def persistence_step(condition, samples, output, count):  # pragma: no cover - compiled
-    """``output`` follows ``condition`` (both (N, m) bool) once they have differed ``samples`` samples in a row;
-    ``count`` the samples they have differed."""
+def persistence_step(condition, samples, output, count, periods):  # pragma: no cover - compiled
+    """``output`` follows ``condition`` (both (N, m) bool) once they have differed ``samples`` sample periods in
+    a row; ``count`` the periods they have differed; this sample stands for ``periods`` periods (1 without a
+    gap before it)."""
     for v in range(condition.shape[0]):
         for c in range(condition.shape[1]):
             if condition[v, c] != output[v, c]:
-                count[v, c] += 1
+                count[v, c] += periods
                 if count[v, c] >= samples:
                     output[v, c] = condition[v, c]
                     count[v, c] = 0

@@ -112,9 +112,9 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
                         "fixes go out ahead so that plant and companion compute at once; same flight either way)")
     p.add_argument("--idle-timeout", type=SECONDS, default=30.0,
                    help="give up after this many seconds without a companion (default 30)")
-    p.add_argument("--priority", type=int, choices=range(0, 100), metavar="0-99", default=0,
-                   help="SCHED_FIFO priority of the plant's stepping thread (default 0 = normal scheduling); "
-                        "refused with a note without CAP_SYS_NICE")
+    p.add_argument("--priority", type=int, choices=range(0, 100), metavar="0-99",
+                   help="SCHED_FIFO priority of the plant's stepping thread (default: 10 with --realtime, 0 = "
+                        "normal scheduling in lockstep); refused with a note without CAP_SYS_NICE")
     p.add_argument("--cpu", type=int, default=-1, help="pin the plant to this CPU (default -1 = any)")
     _add_key(p)
     add_telemetry_options(p, "plant")
@@ -133,7 +133,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p.add_argument("--idle-timeout", type=SECONDS, default=5.0,
                    help="stop after this many seconds without a pose (default 5)")
     p.add_argument("--priority", type=int, choices=range(0, 100), metavar="0-99",
-                   help="SCHED_FIFO priority of the loop (default: the config's [loop] priority, 0 = normal "
+                   help="SCHED_FIFO priority of a real-time loop (default: the config's [loop] priority, 10 "
+                        "unless set; 0 = normal "
                         "scheduling); refused quietly without CAP_SYS_NICE")
     p.add_argument("--cpu", type=int, help="pin the loop to this CPU (default: the config's [loop] cpu, -1 = any)")
     p.add_argument("--stage-times", type=Path, metavar="FILE",
@@ -334,10 +335,11 @@ def cmd_sitl(args) -> int:
     from qfc.ground.options import attach_plant_telemetry, close_all
 
     closers = attach_plant_telemetry(args, server)
-    if args.priority or args.cpu >= 0:  # after the telemetry threads: only the stepping thread is real-time
-        from qfc.realtime import LoopRuntime, LoopSettings
+    from qfc.realtime import REALTIME_PRIORITY, LoopRuntime, LoopSettings
 
-        runtime = LoopRuntime(LoopSettings(gc="python", priority=args.priority, cpu=args.cpu))
+    priority = args.priority if args.priority is not None else REALTIME_PRIORITY if args.realtime else 0
+    if priority or args.cpu >= 0:  # after the telemetry threads: only the stepping thread is real-time
+        runtime = LoopRuntime(LoopSettings(gc="python", priority=priority, cpu=args.cpu))
         runtime.enter()
         print(f"[sitl] scheduling: {'; '.join(runtime.notes)}", flush=True)
     try:

@@ -701,7 +701,7 @@ class Companion:
                 print(f"[fly] {'lockstep' if self.lockstep else 'real time'} with plant at "
                       f"{self.endpoint.peer[0]}:{self.endpoint.peer[1]}; {mods}", flush=True)
             warm_up(self.stack)
-            self.runtime.enter()
+            self.runtime.enter(realtime=not self.lockstep)
             started_wall = time.perf_counter()  # the idle timeout counts from here, not from before the warm-up
             if self.verbose and self.runtime.notes:
                 print(f"[fly] loop: {'; '.join(self.runtime.notes)}", flush=True)

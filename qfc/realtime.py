@@ -7,8 +7,12 @@ override it).
   right after it has sent a tick's answer, on the same generation thresholds the interpreter would use
   (:meth:`LoopRuntime.between_ticks`): a collection then runs in the slack before the next pose instead of
   inside a tick. ``"python"`` leaves the interpreter's automatic collection on.
-- ``priority``: SCHED_FIFO priority 1-99 for the loop's process (0, the default: the normal time-sharing class).
-  Needs CAP_SYS_NICE (or root); where the OS refuses, the loop runs in the normal class and says so once.
+- ``priority``: SCHED_FIFO priority 1-99 for the loop's process in a real-time flight (default
+  ``REALTIME_PRIORITY``; 0: the normal time-sharing class). A lockstep flight has no deadline and always runs in
+  the normal class. Needs CAP_SYS_NICE (or root); where the OS refuses, the loop runs in the normal class and
+  says so once. Why it is on by default: at load 25-29 on 2 cores (other work), a real-time hover in the normal
+  class flew away (10 m; the starved loop skipped most poses) in 2 of 2 half-second pose dropouts, while a 30 min
+  real-time hover at priority 10 under the same load stayed within 0.685-0.710 m (tools/soak.py).
 - ``cpu``: pin the process to this CPU (-1, the default: any). Where the OS refuses, as above.
 """
 
@@ -21,19 +25,20 @@ from dataclasses import dataclass
 from qfc.config import Section
 
 GC_MODES = ("between_ticks", "python")
+REALTIME_PRIORITY = 10  # SCHED_FIFO priority of a real-time loop (the companion's, the plant's) unless configured
 
 
 @dataclass(frozen=True)
 class LoopSettings:
     gc: str = "between_ticks"
-    priority: int = 0
+    priority: int = REALTIME_PRIORITY
     cpu: int = -1
 
     @classmethod
     def from_config(cls, s: Section) -> LoopSettings:
         s.check_known({"gc", "priority", "cpu"})
-        return cls(s.string("gc", "between_ticks", choices=GC_MODES), s.integer("priority", 0, lo=0, hi=99),
-                   s.integer("cpu", -1, lo=-1))
+        return cls(s.string("gc", "between_ticks", choices=GC_MODES),
+                   s.integer("priority", REALTIME_PRIORITY, lo=0, hi=99), s.integer("cpu", -1, lo=-1))
 
 
 class LoopRuntime:
@@ -47,7 +52,8 @@ class LoopRuntime:
         self._thresholds = gc.get_threshold()
         self._was_enabled = gc.isenabled()
 
-    def enter(self) -> None:
+    def enter(self, realtime: bool = True) -> None:
+        """Apply the settings; the scheduling class only when ``realtime`` (a lockstep loop has no deadline)."""
         s = self.s
         if s.cpu >= 0:
             try:
@@ -55,7 +61,7 @@ class LoopRuntime:
                 self.notes.append(f"pinned to CPU {s.cpu}")
             except (OSError, AttributeError, ValueError) as exc:
                 self.notes.append(f"cpu {s.cpu} not available ({_why(exc)}); running on any CPU")
-        if s.priority > 0:
+        if s.priority > 0 and realtime:
             try:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(s.priority))
                 self.notes.append(f"SCHED_FIFO priority {s.priority}")

@@ -144,3 +144,23 @@ def test_qfc_bench_loop_prints_every_stage(tmp_path):
     doc = json.loads((tmp_path / "stage_times.json").read_text())
     assert doc["ticks"] == int(rows[TICK][1]) and doc["modules"]["supervisor"] == "fault_tolerant"
     assert "missed deadlines" in out.stdout and "goal tick p99" in out.stdout
+
+
+def test_a_real_time_loop_asks_for_sched_fifo_by_default_and_a_lockstep_loop_does_not(monkeypatch):
+    """Issue 10/13: in real time the loop asks for SCHED_FIFO REALTIME_PRIORITY unless configured (a starved
+    normal-class loop flew away under load); a lockstep loop, which has no deadline, stays in the normal class."""
+    from qfc.realtime import REALTIME_PRIORITY
+
+    calls = []
+    monkeypatch.setattr("os.sched_setscheduler", lambda pid, policy, param: calls.append(param.sched_priority))
+    settings = LoopSettings.from_config(Section({}, "test.toml"))
+    assert settings.priority == REALTIME_PRIORITY > 0
+    lockstep = LoopRuntime(settings)
+    lockstep.enter(realtime=False)
+    lockstep.exit()
+    assert calls == []
+    realtime = LoopRuntime(settings)
+    realtime.enter(realtime=True)
+    realtime.exit()
+    assert calls == [REALTIME_PRIORITY] and any("SCHED_FIFO priority 10" in n for n in realtime.notes)
+    assert LoopSettings.from_config(Section({"priority": 0}, "test.toml")).priority == 0

@@ -607,7 +607,7 @@ class FlightOptions:
     attack_end_margin: float = 1.0  # the attack stops this long (sim s) before the end
     spoof_source: bool = True
     echo: bool = False
-    priority: int = 0  # SCHED_FIFO priority of both processes (qfc sitl/fly --priority); 0: normal scheduling
+    priority: int | None = None  # SCHED_FIFO priority of both processes (qfc sitl/fly --priority); None: theirs
 
 
 def fly(opts: FlightOptions, key: Path | None, family: str | None, count: int, tag: str) -> FlightResult:
@@ -618,7 +618,7 @@ def fly(opts: FlightOptions, key: Path | None, family: str | None, count: int, t
     if opts.realtime:
         common.append("--realtime")
     common += ["--key", str(key)] if key is not None else ["--no-key"]
-    if opts.priority:
+    if opts.priority is not None:
         common += ["--priority", str(opts.priority)]
     pose_port, gcs_port = _free_port(), _free_port()
     cases = plan(family, count, opts.seed) if family is not None else {}
@@ -828,9 +828,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--clean-flights", type=int, default=1, metavar="K",
                     help="undisturbed flights per mode (default 1; in real time a few give the spread of the missed "
                          "deadlines the attacked flights are compared with)")
-    ap.add_argument("--priority", type=int, default=0, choices=range(0, 100), metavar="0-99",
-                    help="SCHED_FIFO priority of the plant and the companion (real time: the attacker and anything "
-                         "else on the machine then cannot delay their ticks; default 0, normal scheduling)")
+    ap.add_argument("--priority", type=int, choices=range(0, 100), metavar="0-99",
+                    help="SCHED_FIFO priority of the plant and the companion in real time (the attacker and anything "
+                         "else on the machine then cannot delay their ticks; default: theirs, 10; 0: normal class)")
     args = ap.parse_args(argv)
     if args.count < 1 or not (args.duration > 4) or args.clean_flights < 1:
         ap.error("--count and --clean-flights must be >= 1 and --duration > 4")
@@ -845,7 +845,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         opts = FlightOptions(folder, args.duration, args.realtime, args.seed, spoof_source=not args.no_spoof_source,
                              echo=args.echo, priority=args.priority)
         print(f"[fuzz] {'real time' if args.realtime else 'lockstep'} hover {args.duration:g} s, seed {args.seed}, "
-              f"{f'SCHED_FIFO {args.priority}, ' if args.priority else ''}"
+              f"{f'--priority {args.priority}, ' if args.priority is not None else ''}"
               f"{per_family} datagrams per port per family ({per_family * len(args.families)} per port per mode), "
               f"raw sockets: {'yes' if RawSender.available() and opts.spoof_source else 'no'}, capture: "
               f"{'yes' if Sniffer.available() else 'no'}; load {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores",

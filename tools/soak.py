@@ -291,7 +291,7 @@ def fly(opts: argparse.Namespace, out: Path) -> Flight:
         flight.sampler.add("recorder", rec.proc.pid)
         rec.wait_for(re.compile(r"\[record\] recording"), 60)
         common = ["--realtime", "--scenario", opts.scenario, "--duration", f"{duration:g}"]
-        if opts.priority:  # SCHED_FIFO for the plant's stepping thread and the companion's loop
+        if opts.priority is not None:  # SCHED_FIFO for the plant's stepping thread and the companion's loop
             common += ["--priority", str(opts.priority)]
         plant, flight.plant_port = start_plant([*common, "--log", str(flight.truth), *key, *zenoh, "--zenoh-listen",
                                                 f"tcp/{LOOPBACK}:0", "--zenoh-connect", rec_ep], echo=opts.echo,
@@ -761,9 +761,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--loe", type=float, default=0.2, help="loss of effectiveness of each fault (default 0.2)")
     ap.add_argument("--hold", type=float, default=20.0,
                     help="seconds each loss lasts before `qfc inject clear` (default 20; at most half the interval)")
-    ap.add_argument("--priority", type=int, default=0, choices=range(0, 100), metavar="0-99",
-                    help="SCHED_FIFO priority of the plant and the companion (qfc sitl/fly --priority; default 0, "
-                         "normal scheduling)")
+    ap.add_argument("--priority", type=int, choices=range(0, 100), metavar="0-99",
+                    help="SCHED_FIFO priority of the plant and the companion (qfc sitl/fly --priority; default: "
+                         "theirs, 10 in real time; 0: the normal class)")
     args = ap.parse_args(argv)
     if not (args.minutes > 0 and math.isfinite(args.minutes)):
         ap.error("--minutes must be a positive number")

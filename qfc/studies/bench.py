@@ -63,8 +63,8 @@ def add_bench_parser(sub) -> None:
     q.add_argument("--telemetry", action="store_true",
                    help="the companion publishes its telemetry (zenoh peer on a free loopback port)")
     q.add_argument("--priority", type=int, choices=range(0, 100), metavar="0-99",
-                   help="qfc fly --priority and qfc sitl --priority (SCHED_FIFO; default: the config's, normal "
-                        "scheduling for the plant)")
+                   help="qfc fly --priority and qfc sitl --priority (SCHED_FIFO; default: theirs, 10 in real "
+                        "time; 0: the normal class)")
     q.add_argument("--cpu", type=int, help="qfc fly --cpu (default: the config's)")
     q.add_argument("--keep", type=Path, metavar="DIR", help="keep the stage times, logs and truth in DIR")
     q = bsub.add_parser("lockstep", help="steps/s and CPU per step of a two-process lockstep flight",

@@ -46,6 +46,7 @@ import os
 import re
 import socket
 import struct
+import subprocess
 import sys
 import tempfile
 import threading
@@ -672,11 +673,18 @@ def fly(opts: FlightOptions, key: Path | None, family: str | None, count: int, t
                 time.sleep(0.01)
             thread = threading.Thread(target=attacker.run, daemon=True, name="fuzz-attacker")
             thread.start()
-        budget = opts.duration * 6 + 60
-        plant_rc = plant.wait(budget)
+        budget = opts.duration * 30 + 60  # a lockstep flight on a loaded 2-core machine runs far below 1x
+        try:
+            plant_rc = plant.wait(budget)
+        except subprocess.TimeoutExpired:  # a flight the attack stalled: a result, not the end of the run
+            print(f"[fuzz] {tag}: the plant did not finish within {budget:g} s; stopped", flush=True)
+            plant_rc = -9
         if attacker is not None:
             attacker.stop()
-        fly_rc = fly_child.wait(30.0)
+        try:
+            fly_rc = fly_child.wait(30.0)
+        except subprocess.TimeoutExpired:
+            fly_rc = -9
     finally:
         if attacker is not None:
             attacker.stop()

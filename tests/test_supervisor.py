@@ -6,12 +6,14 @@ import numpy as np
 import pytest
 
 from qfc.config import ConfigError
+from qfc.diagnosers.abrupt import _predict_correct
+from qfc.diagnosers.reduced_ftsmo import zeta_diagonal
 from qfc.loop import FlightStack, companion_config
 from qfc.messages import AttitudeReference, Diagnosis, FaultEstimate, Measurement, Reference, StateEstimate, Wrench
+from qfc.model import load_vehicle, mixer_matrix
 from qfc.supervisor.landing import LandingSettings
 from qfc.supervisor.modes import MODES
-from qfc.supervisor.supervisor import Supervisor, SupervisorSettings
-from sitl.plant import load_vehicle
+from qfc.supervisor.supervisor import Supervisor, SupervisorSettings, _shadow_step
 
 P = load_vehicle()
 DT = 0.002
@@ -174,7 +176,7 @@ def test_monitor_shows_the_supervisor():
 
     from rich.console import Console
 
-    from qfc.monitor import MonitorState, render
+    from qfc.ground.monitor import MonitorState, render
 
     state = MonitorState("v")
     now = time.time()
@@ -213,3 +215,62 @@ def test_a_rotor_given_up_reseeds_the_observer_also_when_the_landing_starts_at_o
     baseline = unexplained - change
     np.testing.assert_allclose(shift[0, 2], baseline[0, 0] - 0.1)
     np.testing.assert_allclose(shift[0, 3:6], baseline[0, 1:] - 2.0)
+
+
+def test_a_fast_fit_at_the_failure_level_gives_the_rotor_up_within_the_attack_time():
+    s = Script(failure_loe=0.75)
+    s.tick(5)
+    s.suspected[1], s.fast[1] = True, 0.5
+    s.tick(10)
+    s.fast[1] = 0.9
+    s.tick()
+    assert s.sup.failed[0] == 2 and s.sup.mode == "rotor_failure"
+
+
+def test_the_shadow_filter_is_the_fast_estimators_filter_seen_by_a_thrust():
+    """F_c[T_i] (the supervisor's shadow) is the fast estimator's delta estimate when channel c's unexplained
+    acceleration is T_i: the same steady-state filter (qfc.diagnosers.abrupt._predict_correct), driven by a
+    double integrator of T_i, in error coordinates."""
+    sup = Supervisor(P, 1, DT, SupervisorSettings(), LandingSettings())
+    x = np.zeros((1, 4, 3))
+    q, v = np.zeros(4), np.zeros(4)
+    thrust = np.zeros((1, 4))
+    for k in range(150):
+        thrust[0] = [0.0, 0.0, 0.0, 0.0] if k < 10 else [1.0, 2.0, 0.5, 4.0 + np.sin(0.1 * k)]
+        a = np.full(4, thrust[0, 3])  # every channel sees rotor 4's thrust as its acceleration
+        q, v = q + DT * v + 0.5 * DT * DT * a, v + DT * a
+        _predict_correct(x, q[None], np.zeros((1, 4)), sup._shadow_K, DT)
+        _shadow_step(thrust, sup._shadow_K, DT, sup._shadow[0], sup._shadow[1], sup._shadow[2])
+        np.testing.assert_allclose(sup._shadow[2][0, :, 3], x[0, :, 2], atol=1e-9)
+
+
+def test_in_attack_time_the_observer_follows_the_fast_filter():
+    """Each tick of attack_time ("follow") the observer's z, phi, theta, psi disturbances are set to the fast
+    estimator's unexplained acceleration plus zeta M (gamma F[T]): the accommodated loss, passed through the filter
+    that the unexplained acceleration came through (with thrusts steady for long, F[T] = T); after attack_time the
+    sliding modes are left alone (only gamma's moves shift them)."""
+    s = Script(loe_rate=50.0, attack_transfer="follow")
+    unexplained, change = np.array([[0.5, 20.0, -1.0, 0.2]]), np.array([[0.3, 19.0, -2.0, 0.1]])
+    T = np.full((1, 4), 4.0)
+    meas = Measurement(s.t, np.array([[0.0, 0.0, 1.0]]), np.zeros((1, 3)))
+    est = StateEstimate(np.array([[0.0, 0.0, 1.0]]), np.zeros((1, 3)), np.full((1, 3), 0.1), np.zeros((1, 3)),
+                        np.zeros((1, 3)), np.full((1, 3), 2.0))
+    quiet = FaultEstimate(unexplained, change, np.zeros((1, 4)), np.zeros(1), np.zeros((1, 4), dtype=bool))
+    for _ in range(500):  # 1 s of steady thrust: the shadow has converged
+        s.tick()
+        assert s.sup.disturbance_shift(meas, est, quiet, T) is None
+    s.suspected[3], s.fast[3] = True, 0.4
+    fast = FaultEstimate(unexplained, change, np.array([[0, 0, 0, 0.4]]), np.zeros(1),
+                         np.array([[False, False, False, True]]))
+    shifts = []
+    for _ in range(60):
+        s.tick()
+        shifts.append(s.sup.disturbance_shift(meas, est, fast, T))
+    assert all(shift is not None for shift in shifts)
+    expected = unexplained + zeta_diagonal(P, np.zeros((1, 3))) * ((s.sup.loe * T) @ mixer_matrix(P).T)
+    np.testing.assert_allclose(shifts[-1][0, 3:6], expected[0, 1:] - 2.0, atol=1e-6)
+    np.testing.assert_allclose(shifts[-1][0, 2], expected[0, 0] - 0.1, atol=1e-6)
+    assert expected[0, 1] < unexplained[0, 1]  # rotor 4's loss (tau_phi = L (T3 - T4)) in the model
+    s.tick(20)  # after attack_time (0.15 s = 75 ticks), with gamma steady: no shift
+    after = s.sup.disturbance_shift(meas, est, fast, T)
+    assert after is None or np.allclose(after, 0.0, atol=1e-12)

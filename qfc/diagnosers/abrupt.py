@@ -56,6 +56,8 @@ from qfc.registry import register
 MAX_STEP_PERIODS = 10  # steps up to this many periods get their own gains (the loop clamps longer ones: a gap)
 HYPOTHESES: tuple[tuple[int, ...], ...] = tuple((i,) for i in range(4)) + tuple(combinations(range(4), 2))
 MEMBERS = np.array([[i in h for i in range(4)] for h in HYPOTHESES])  # (H, 4) bool
+DEFAULT_MEASUREMENT_SIGMA = (3e-4, 1.75e-3, 1.75e-3, 1.75e-3)  # z m, angles rad
+DEFAULT_JERK_SIGMA = (3.0, 45.0, 45.0, 3.0)  # z m/s^3, angles rad/s^3, per sqrt(Hz)
 KEYS = {"type", "measurement_sigma", "jerk_sigma", "disturbance_sigma", "baseline_delay", "baseline_window",
         "threshold",
         "pair_margin", "persistence", "release", "min_loe", "min_thrust", "start_time", "min_height"}
@@ -83,7 +85,7 @@ def kalman_gains(dt: float, measurement_sigma: np.ndarray, jerk_sigma: np.ndarra
 @register("fault_estimator", "abrupt_change")
 class AbruptChangeEstimator:
     def __init__(self, params: QBall2Params, n_vehicles: int, dt: float, *,
-                 measurement_sigma=(3e-4, 1.75e-3, 1.75e-3, 1.75e-3), jerk_sigma=(3.0, 45.0, 45.0, 3.0),
+                 measurement_sigma=DEFAULT_MEASUREMENT_SIGMA, jerk_sigma=DEFAULT_JERK_SIGMA,
                  disturbance_sigma=(0.05, 0.3, 0.3, 0.05), baseline_delay: float = 0.1,
                  baseline_window: float = 0.2, threshold: float = 30.0,
                  pair_margin: float = 30.0, persistence: int = 4, release: int = 50, min_loe: float = 0.08,
@@ -139,8 +141,8 @@ class AbruptChangeEstimator:
         s.check_known(KEYS)
         return cls(
             params, n, dt,
-            measurement_sigma=s.vector("measurement_sigma", 4, (3e-4, 1.75e-3, 1.75e-3, 1.75e-3), lo=1e-9),
-            jerk_sigma=s.vector("jerk_sigma", 4, (3.0, 45.0, 45.0, 3.0), lo=1e-6),
+            measurement_sigma=s.vector("measurement_sigma", 4, DEFAULT_MEASUREMENT_SIGMA, lo=1e-9),
+            jerk_sigma=s.vector("jerk_sigma", 4, DEFAULT_JERK_SIGMA, lo=1e-6),
             disturbance_sigma=s.vector("disturbance_sigma", 4, (0.05, 0.3, 0.3, 0.05), lo=0.0),
             baseline_delay=s.number("baseline_delay", 0.1, lo=0.0),
             baseline_window=s.number("baseline_window", 0.2, lo=0.0, lo_open=True),

@@ -10,7 +10,9 @@ Every tick, per vehicle, between the diagnoser and the controllers (:meth:`Super
      estimator does not see; and ``loe_source = "identification"``, the thesis's FAC, uses only this).
    A rotor newly accommodated on the fast estimate follows every rise of its target at ``loe_rate`` per second
    for ``attack_time`` (the fast estimate converges from below); otherwise gamma follows the target through a
-   first-order lag (``loe_time_constant``), still rate-limited.
+   first-order lag (``loe_time_constant``), still rate-limited. With ``attack_transfer = "follow"`` (not the
+   default) the observer's disturbance estimates follow the fast estimator's filter every tick for the same
+   ``attack_time`` (:meth:`Supervisor.disturbance_shift`, docs/tuning/sweep.md).
 2. Rotor failure. A rotor whose target reaches ``failure_loe`` is given up (mode rotor_failure): Algorithm 3
    on (11b)'s moments (qfc.controllers.rotor_failure.algorithm3), the three-rotor allocation (qfc.allocation),
    (66)-(67) with the measured psi (the reference's ``yaw_free``), and the observer fed with the thrusts the
@@ -42,6 +44,7 @@ import numpy as np
 
 from qfc.config import Section
 from qfc.controllers.rotor_failure import algorithm3, margins_into, rate_bounds
+from qfc.diagnosers.abrupt import DEFAULT_JERK_SIGMA, DEFAULT_MEASUREMENT_SIGMA, kalman_gains
 from qfc.diagnosers.reduced_ftsmo import zeta_diagonal
 from qfc.jit import kernel
 from qfc.messages import (
@@ -61,6 +64,7 @@ from qfc.supervisor.landing import LandingSettings, SpiralLanding
 from qfc.supervisor.modes import ACCOMMODATING, EMERGENCY_LANDING, LANDED, MODES, NOMINAL, ROTOR_FAILURE
 
 LOE_SOURCES = ("fast", "identification")
+ATTACK_TRANSFERS = ("follow", "edge")
 
 
 @dataclass(frozen=True)
@@ -72,6 +76,8 @@ class SupervisorSettings:
     loe_time_constant: float = 0.1  # s, first-order lag of the accommodated gamma once it is accommodated
     loe_rate: float = 50.0  # 1/s, its largest rate of change
     attack_time: float = 0.15  # s after the onset during which gamma follows every rise of its target at once
+    attack_transfer: str = "edge"  # observer's disturbance in attack_time: "edge": set once, at the raise;
+    # "follow": set every tick from the fast filter (docs/tuning/sweep.md: mixed, not the default)
     release_time: float = 1.0  # s the Ch. 3 alarm must stay down before a given-up rotor is taken back
     handover_time: float = 0.1  # s after a rotor is given up or taken back during which ...
     handover_rate: float = 300.0  # N/s ... every thrust command moves at most this fast
@@ -94,6 +100,7 @@ class SupervisorSettings:
             s.number("loe_time_constant", d.loe_time_constant, lo=0.0),
             s.number("loe_rate", d.loe_rate, lo=0.0, lo_open=True),
             s.number("attack_time", d.attack_time, lo=0.0),
+            s.string("attack_transfer", d.attack_transfer, choices=ATTACK_TRANSFERS),
             s.number("release_time", d.release_time, lo=0.0),
             s.number("handover_time", d.handover_time, lo=0.0),
             s.number("handover_rate", d.handover_rate, lo=0.0, lo_open=True),
@@ -123,6 +130,7 @@ class Supervisor:
         self.events: list[tuple[float, int, str, str]] = []  # (t, vehicle, mode, reason) of every transition
         self.loe = np.zeros((n_vehicles, 4))  # accommodated gamma
         self._attack_since = np.full((n_vehicles, 4), np.inf)  # when each rotor's accommodation began
+        self._attacking = np.zeros((n_vehicles, 4), dtype=bool)  # in its attack_time on the fast estimate now
         self.failed = np.zeros(n_vehicles, dtype=int)
         self._quiet = np.zeros(n_vehicles)  # s the failed rotor's alarm has been down
         self._confirmed = np.zeros(n_vehicles, dtype=bool)  # the Ch. 3 diagnoser has raised the failed rotor's alarm
@@ -143,6 +151,11 @@ class Supervisor:
         self._shift_loe = np.zeros((n_vehicles, 4))  # gamma the observer's model had at the last transfer
         self._shift_suspected = np.zeros((n_vehicles, 4), dtype=bool)
         self._MT = mixer_matrix(params).T
+        self._M = mixer_matrix(params)
+        # The fast estimator's filter as seen by each rotor's expected thrust (F_c[T_i]: its delta estimate's
+        # response, channel c, to an acceleration T_i), in error coordinates (q, q' errors, delta estimate).
+        self._shadow_K = kalman_gains(dt, np.asarray(DEFAULT_MEASUREMENT_SIGMA), np.asarray(DEFAULT_JERK_SIGMA))[0]
+        self._shadow = np.zeros((3, n_vehicles, 4, 4))
         self._lock = threading.Lock()
         self._land_requests: list[str] = []  # from other threads (the GCS view); read on the next tick
         self.last: SupervisorDecision | None = None
@@ -235,7 +248,12 @@ class Supervisor:
         # low: for attack_time the accommodated gamma follows every rise at once (rate-limited); falls, (45)'s
         # estimates (which can spike when an alarm rises: a FAC flight of fac_table8 was lost), and everything
         # after, through the lag.
+        # (Where _attack_since is inf, t - inf < attack_time holds: every rise not on a fresh fast estimate, (45)'s
+        # included, is followed at once, not through the lag as said above. Left as it is by the "follow" change,
+        # whose attack window (_attacking) needs a finite start; Table 8 and the sweep were measured with it.)
         attack = (t - self._attack_since < s.attack_time) & (step > 0)
+        self._attacking = (np.isfinite(self._attack_since) & (t - self._attack_since < s.attack_time) & (source == 2)
+                           & (flying & airborne & (self.failed == 0))[:, None])
         if s.loe_time_constant > 0:
             step = np.where(attack, step, step * min(1.0, dt / s.loe_time_constant))
         step = np.clip(step, -s.loe_rate * dt, s.loe_rate * dt)
@@ -277,6 +295,7 @@ class Supervisor:
         landing asked for (the common tick): what its steps leave, without them."""
         self._quiet[:] = 0.0
         self._attack_since[:] = np.inf
+        self._attacking[:] = False
         self.switched = np.zeros(self.n, dtype=bool)
         self._idle = True
         self.last = SupervisorDecision(self.modes.copy(), self.failed.copy(), self.loe.copy(), self.margins.copy(),
@@ -300,21 +319,43 @@ class Supervisor:
         zeta M (gamma T) at a rotor failure the pitch estimate jumped to 37 rad/s^2 and the vehicle pitched past
         80 deg; with the baseline at a partial loss, whose rate-limited gamma still moves after the edge, the
         peak error of a 50 % loss grew from 0.17-0.35 m to 1.5-2.1 m.)
+        For ``attack_time`` after a fresh fast accommodation (``attack_transfer = "follow"``) the z, phi, theta,
+        psi disturbances are set so every tick, not once at the raise: the raise's one sample of the filtered delta
+        carries its noise and the selection of a statistic that has just crossed its threshold (on a 40 % loss of
+        rotor 4, fac_sweep seed 4, it set the roll disturbance 6 rad/s^2 above the truth; the sliding modes bled it
+        off at their K3 slope over 0.25 s while the attitude law compensated the phantom and rolled the vehicle
+        17 deg the other way: 0.47 m). Followed every tick, the noise is not held. The delta of the fast filter
+        lags the unexplained acceleration by its own dynamics (30-50 ms), while the accommodation raises the
+        thrusts at once: delta + zeta M (gamma T) with the present T read the boost as a loss not yet
+        accommodated (-5 to -6 rad/s^2 on roll; 0.30 m on 40 % rotor 4 seed 1). So the model's part passes
+        through the same filter: delta + zeta M (gamma F[T]), F_c[T_i] the fast filter's delta estimate for an
+        acceleration T_i on channel c (:func:`_shadow_step`, run every tick on the expected thrusts; the fast
+        estimator's default gains, DEFAULT_MEASUREMENT_SIGMA / DEFAULT_JERK_SIGMA of qfc.diagnosers.abrupt: a
+        config that changes the estimator's sigmas misaligns it, and so do periods other than the nominal one: the
+        shadow steps once per tick with the nominal gains). With delta = F[d - zeta M (gamma_true T)] (38)
+        this is F[d + zeta M ((gamma - gamma_true) T)]: the disturbance left with the accommodated gamma, as the
+        fast filter sees it; gamma itself enters without the filter's lag.
         ``thrust``: the healthy-rotor expectation.
         """
+        if self.s.attack_transfer == "follow":
+            _shadow_step(np.ascontiguousarray(thrust, dtype=float), self._shadow_K, self.dt, self._shadow[0],
+                         self._shadow[1], self._shadow[2])
         if self._idle and self._shift_clear:
             return None  # nothing accommodated, suspected or switched, now or at the last transfer
         d_gamma = self.loe - self._shift_loe
         self._shift_loe = self.loe.copy()
-        edges = switched = np.zeros(self.n, dtype=bool)
+        edges = switched = holding = np.zeros(self.n, dtype=bool)
         if fast is not None:
             # Also while landing: Case 3 gives the rotor up and starts the landing in the same tick (skipping the
             # transfer there pitched the vehicle past 40 deg in 0.6 s and lost it).
             switched = self.switched & (self.modes < LANDED)
             edges = (fast.suspected != self._shift_suspected).any(axis=1) & (self.modes < LANDED)
             self._shift_suspected[:] = fast.suspected
+            if self.s.attack_transfer == "follow":
+                holding = self._attacking.any(axis=1) & ~switched
+                edges = edges & ~holding
         self._shift_clear = not self._shift_loe.any() and not self._shift_suspected.any()
-        if not d_gamma.any() and not edges.any():
+        if not d_gamma.any() and not edges.any() and not holding.any():
             return None
         wrench = (d_gamma * thrust) @ self._MT  # (sum f, tau) of the newly modelled loss
         shift = np.zeros((self.n, 6))
@@ -323,12 +364,19 @@ class Supervisor:
         # A suspicion raised or dropped: what the fast estimator leaves unexplained with the accommodated loss
         # in the model. A rotor given up or taken back: the thrusts have just jumped (accommodation, hand-over),
         # which the filtered unexplained acceleration has not seen yet; the pre-onset baseline instead.
-        for rows, residual in ((np.flatnonzero(edges & ~switched), None), (np.flatnonzero(switched), "baseline")):
+        # In attack_time ("follow"), every tick: the fast filter's delta plus the accommodated loss passed through
+        # that filter, delta + zeta M (gamma F[T]) (see above).
+        for rows, residual in ((np.flatnonzero(edges & ~switched), None), (np.flatnonzero(switched), "baseline"),
+                               (np.flatnonzero(holding), "follow")):
             if rows.size == 0:
                 continue
             if residual is None:
                 zeta = zeta_diagonal(self.p, meas.eta1[rows])
                 value = fast.unexplained[rows] + zeta * ((self.loe[rows] * thrust[rows]) @ self._MT)
+            elif residual == "follow":
+                zeta = zeta_diagonal(self.p, meas.eta1[rows])
+                filtered = np.einsum("vci,ci,vi->vc", self._shadow[2][rows], self._M, self.loe[rows])
+                value = fast.unexplained[rows] + zeta * filtered
             else:
                 value = fast.unexplained[rows] - fast.change[rows]
             shift[rows, 2] = value[:, 0] - est.xi3[rows, 2]
@@ -407,6 +455,21 @@ class Supervisor:
 
 
 _SOURCE = {0: "none", 1: "Ch. 3 identification (45)", 2: "fast estimate"}
+
+
+@kernel
+def _shadow_step(thrust, K, dt, eq, ev, dh):  # pragma: no cover - compiled
+    """One step of the fast estimator's steady-state filter (qfc.diagnosers.abrupt._predict_correct) driven by
+    an acceleration equal to each rotor's expected thrust, per channel c and rotor i, in error coordinates: ``eq``,
+    ``ev`` (N, 4, 4) the q, q' errors, ``dh`` (N, 4, 4) its delta estimate F_c[T_i], in place."""
+    for v in range(eq.shape[0]):
+        for c in range(4):
+            for i in range(4):
+                a = thrust[v, i] - dh[v, c, i]
+                innovation = eq[v, c, i] + dt * ev[v, c, i] + 0.5 * dt * dt * a
+                ev[v, c, i] = ev[v, c, i] + dt * a - K[c, 1] * innovation
+                eq[v, c, i] = (1.0 - K[c, 0]) * innovation
+                dh[v, c, i] += K[c, 2] * innovation
 
 
 @kernel

@@ -96,9 +96,13 @@ def test_demo_exits_0_prints_the_table_and_leaves_no_child(tmp_path):
 @pytest.mark.parametrize("how", ["sigint", "ctrl-c", "sigterm"])
 def test_interrupted_demo_stops_its_children(tmp_path, how):
     scenario = private_scenario(tmp_path, 120.0)
+    # A shell that starts the test run in the background (`cmd &`, nohup) leaves SIGINT ignored, and a process
+    # that starts with SIGINT ignored keeps it ignored (Python installs its KeyboardInterrupt handler only over
+    # the default): give the demo the default disposition, as a terminal starts it.
     demo = subprocess.Popen([sys.executable, "-m", "qfc", "demo", "--scenario", str(scenario), "--out",
                              str(tmp_path / "demo")], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            cwd=REPO, start_new_session=True)
+                            cwd=REPO, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     children: list[int] = []
     try:
         deadline = time.monotonic() + 60

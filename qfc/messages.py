@@ -84,6 +84,8 @@ class Diagnosis:
     alarms: np.ndarray  # (N, 4) bool, per-rotor alarm A_i (Algorithms 1, 2)
     fault_estimate: np.ndarray  # (N, 4) f_hat (45), N
     loe_estimate: np.ndarray  # (N, 4) gamma_hat_i = f_hat_i / T_i
+    loe_interval: np.ndarray | None = None  # (N, 4) half-width of a 95 % confidence interval of gamma_hat_i
+    # (0 where no alarm); None: the diagnoser gives none (the thesis's (45))
 
 
 @dataclass

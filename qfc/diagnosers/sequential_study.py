@@ -1,0 +1,320 @@
+"""Record, calibrate and compare: the sequential diagnoser (qfc.diagnosers.sequential) against the thesis's
+(qfc.diagnosers.fd, ``reduced_ftsmo``) on the same flights (issue 12, docs/fd_sharp.md).
+
+The fdsharp_* scenarios fly the baseline companion (nothing acts on a diagnosis), so what a diagnoser sees of a
+seeded flight does not depend on which diagnoser it is: ``record`` flies each seed once and keeps the diagnoser
+inputs (pose from the wire, commanded thrusts) and the plant's truth; ``compare`` replays both diagnosers on them
+(the thesis's with the settings and bounds of ``fd_nominal``, its calibrated reference) and scores both with
+qfc.diagnosers.report.score_flight and identification_table, the scoring of ``qfc report fd``.
+
+    python3 -m qfc.diagnosers.sequential_study record fdsharp_sequence --seeds 5 --out runs/fdsharp/sequence
+    python3 -m qfc.diagnosers.sequential_study calibrate runs/fdsharp/cal47 runs/fdsharp/cal73 runs/fdsharp/calto
+    python3 -m qfc.diagnosers.sequential_study compare runs/fdsharp/sequence [--set threshold=80]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from qfc.config import Section
+from qfc.diagnosers.campaign import Flight, scenario_companion
+from qfc.diagnosers.report import identification_table, score_flight, windows
+from qfc.diagnosers.sequential import SequentialDiagnoser, calibrate, read_settings, replay
+
+TRUTH_KEYS = ("phi", "theta", "T_cmd1", "T_cmd2", "T_cmd3", "T_cmd4", "z", "on_ground")
+THESIS_SCENARIO = "fd_nominal"  # the thesis diagnoser's settings and bounds (helix47_gusts) come from here
+LOST_TILT_DEG = 60.0  # as qfc campaign's lost_tilt_deg
+
+
+def record_one(scenario: str, seed: int, out: Path) -> str:
+    from qfc.sim import simulate
+
+    rows: list[np.ndarray] = []
+
+    def tap(record, plant) -> None:
+        m = record.measurement
+        rows.append(np.concatenate([[m.t], m.position[0], m.eta1[0], record.rotors.thrust[0]]))
+
+    # The same flight as the scenario's (sharp: the baseline's laws, nothing acts on a diagnosis), with the cheap
+    # residual monitor in the loop instead: the diagnosers are replayed on the recorded inputs.
+    overrides = {k: v for k, v in scenario_companion(scenario).items() if k not in ("diagnoser",)}
+    overrides["diagnoser"] = {"type": "residuals"}
+    truth, stack = simulate(scenario, overrides, seed=seed, on_tick=tap, companion="baseline")
+    data = np.array(rows)
+    n = len(data)
+    gamma = np.stack([truth[f"gamma{i}"][:n] for i in range(1, 5)], axis=1)
+    tilt = float(np.degrees(np.max(np.maximum(np.abs(truth["phi"]), np.abs(truth["theta"])))))
+    meta = {"scenario": scenario, "seed": seed, "dt": stack.dt_nominal, "max_tilt_deg": tilt,
+            "rotor_bandwidth": stack.rotor_model.bandwidth, "date": time.strftime("%Y-%m-%d %H:%M:%S UTC")}
+    path = out / f"seed{seed}.npz"
+    np.savez_compressed(path, inputs=data, gamma=gamma, meta=json.dumps(meta),
+                        **{f"truth_{k}": truth[k][:n] for k in TRUTH_KEYS if k in truth})
+    return f"{path} (max tilt {tilt:.1f} deg)"
+
+
+def load(folder: Path) -> list[dict[str, Any]]:
+    out = []
+    for p in sorted(folder.glob("seed*.npz"), key=lambda p: int(p.stem[4:])):
+        z = np.load(p)
+        meta = json.loads(str(z["meta"]))
+        truth = {k: z[f"truth_{k}"] for k in TRUTH_KEYS if f"truth_{k}" in z}
+        inputs, gamma = z["inputs"], z["gamma"]
+        # A lost vehicle (|roll| or |pitch| past LOST_TILT_DEG) is scored up to the loss only.
+        tilt = np.degrees(np.maximum(np.abs(truth["phi"]), np.abs(truth["theta"])))
+        lost = np.flatnonzero(tilt > LOST_TILT_DEG)
+        meta["lost_at"] = float(inputs[lost[0], 0]) if lost.size else None
+        if lost.size:
+            n = int(lost[0])
+            inputs, gamma, truth = inputs[:n], gamma[:n], {k: v[:n] for k, v in truth.items()}
+        out.append({"inputs": inputs, "gamma": gamma, "meta": meta, "dt": meta["dt"],
+                    "bandwidth": meta["rotor_bandwidth"], "truth": truth})
+    return out
+
+
+def sequential_settings(scenario: str, sets: dict[str, Any] | None = None) -> dict[str, Any]:
+    table = dict(scenario_companion(scenario)["diagnoser"])
+    table.update(sets or {})
+    return read_settings(Section(table, scenario, ("diagnoser",)))
+
+
+def replay_sequential(rec: dict[str, Any], settings: dict[str, Any]) -> Flight:
+    from qfc.model import load_vehicle
+
+    start = time.perf_counter()
+    d = SequentialDiagnoser(load_vehicle(), 1, rec["dt"], settings)
+    o = replay(d, rec["inputs"], rec["bandwidth"], rec["dt"])
+    T = np.zeros_like(o["loe"])
+    f = Flight(rec["meta"]["seed"], rec["inputs"][:, 0], o["e"], o["e"], o["detected"], o["alarms"], T, o["loe"],
+               rec["gamma"], rec["truth"], time.perf_counter() - start)
+    f.interval = o["interval"]  # type: ignore[attr-defined]
+    return f
+
+
+def replay_thesis(rec: dict[str, Any]) -> Flight:
+    from qfc.actuators import RotorModel
+    from qfc.diagnosers.bounds import load_calibration
+    from qfc.diagnosers.fd import FaultDiagnoser
+    from qfc.diagnosers.fd import read_settings as fd_settings
+    from qfc.messages import Measurement
+    from qfc.model import load_vehicle
+
+    table = scenario_companion(THESIS_SCENARIO)["diagnoser"]
+    settings = fd_settings(Section(table, THESIS_SCENARIO, ("diagnoser",)))
+    cal = load_calibration(table["bounds"], THESIS_SCENARIO)
+    dt = rec["dt"]
+    diag = FaultDiagnoser(load_vehicle(), 1, dt, settings, cal)
+    model = RotorModel(1, rec["bandwidth"])
+    n = len(rec["inputs"])
+    cols = {k: np.zeros((n, 4)) for k in ("residuals", "filtered", "fault_estimate", "loe_estimate")}
+    alarms, detected = np.zeros((n, 4), dtype=bool), np.zeros(n, dtype=bool)
+    start = time.perf_counter()
+    for k, row in enumerate(rec["inputs"]):
+        d = diag.step(Measurement(row[0], row[None, 1:4], row[None, 4:7]), None, model.thrust.copy(), dt)
+        model.step(row[None, 7:11], dt)
+        for name, arr in cols.items():
+            arr[k] = getattr(d, name)[0]
+        alarms[k], detected[k] = d.alarms[0], d.detected[0]
+    return Flight(rec["meta"]["seed"], rec["inputs"][:, 0], cols["residuals"], cols["filtered"], detected, alarms,
+                  cols["fault_estimate"], cols["loe_estimate"], rec["gamma"], rec["truth"],
+                  time.perf_counter() - start)
+
+
+def onset_metrics(f: Flight) -> list[dict[str, Any]]:
+    """Per fault window: detection and isolation delay, wrong-rotor alarms raised in it, time until gamma_hat is
+    within 20 % of the truth (first entry, and from when it stays), mean |gamma_hat - gamma| / gamma over the
+    window from the isolation on and over the whole window, release delay."""
+    sc = score_flight(f)
+    t = f.t
+    out = []
+    for o in sc["onsets"]:
+        i = o["rotor"] - 1
+        start = o["at"]
+        end = next((e["at"] for e in sc["ends"] if e["rotor"] == o["rotor"] and e["at"] > start), None)
+        stop = end if end is not None else float(t[-1])
+        m = (t >= start) & (t < stop)
+        g = f.gamma[m, i]
+        gh = f.loe_estimate[m, i]
+        within = np.abs(gh - g) <= 0.2 * g
+        first = float(t[m][np.argmax(within)] - start) if within.any() else None
+        stays = None
+        if within.any() and within[-1]:
+            outside = np.flatnonzero(~within)
+            stays = float(t[m][outside[-1] + 1] - start) if outside.size else 0.0
+        err_all = float(np.mean(np.abs(gh - g) / g))
+        iso = o["isolate"]
+        after = m & (t >= start + (iso if iso is not None else np.inf))
+        err_iso = float(np.mean(np.abs(f.loe_estimate[after, i] - f.gamma[after, i]) / f.gamma[after, i])) \
+            if after.any() else None
+        bias = float(np.mean(f.loe_estimate[after, i] - f.gamma[after, i])) if after.any() else None
+        wrong = []
+        for j in range(4):
+            if j == i or np.any(f.gamma[m, j] > 0):
+                continue
+            a = f.alarms[:, j]
+            rise = np.flatnonzero(~a[:-1] & a[1:]) + 1
+            wrong += [float(t[k]) for k in rise if start <= t[k] < stop]
+        release = next((e["off"] for e in sc["ends"] if e["rotor"] == o["rotor"] and e["at"] == end), None)
+        out.append({"rotor": o["rotor"], "at": start, "gamma": o["gamma"], "detect": o["detect"],
+                    "detect_was_on": o["detect_was_on"], "isolate": iso, "wrong": wrong, "within20": first,
+                    "stays20": stays, "err_all": err_all, "err_iso": err_iso, "bias": bias,
+                    "end": end, "release": release})
+    return out
+
+
+def _s(x: float | None, fmt: str = "{:.3f}") -> str:
+    return "-" if x is None else fmt.format(x)
+
+
+def compare(folder: Path, sets: dict[str, Any], jobs: int = 1, full: bool = False) -> int:
+    recs = load(folder)
+    scenario = recs[0]["meta"]["scenario"]
+    settings = sequential_settings(scenario, sets)
+    lost = [f"seed {r['meta']['seed']} at {r['meta']['lost_at']:.2f} s" for r in recs if r["meta"]["lost_at"]]
+    print(f"compare on {folder}: scenario {scenario}, {len(recs)} flights (seeds "
+          f"{', '.join(str(r['meta']['seed']) for r in recs)}); lost (scored up to the loss): "
+          f"{', '.join(lost) or 'none'}", flush=True)
+    with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
+        seq = list(pool.map(replay_sequential, recs, [settings] * len(recs)))
+        thesis = list(pool.map(replay_thesis, recs))
+    rows: dict[str, list[dict[str, Any]]] = {}
+    for name, flights in (("thesis", thesis), ("sequential", seq)):
+        per = [onset_metrics(f) for f in flights]
+        rows[name] = [dict(r, seed=f.seed) for f, rs in zip(flights, per, strict=True) for r in rs]
+        scores = [score_flight(f) for f in flights]
+        rows[name + "_fa"] = [{"false_alarms": len(s["false_alarms"]), "false_det": len(s["false_detections"]),
+                               "dropouts": len(s["dropouts"]), "fa_list": s["false_alarms"]} for s in scores]
+        if full:
+            print(f"\n== {name}: per onset")
+            print(f"{'seed':>6}{'rotor':>6}{'onset':>7}{'gamma':>6}{'detect':>8}{'isolate':>8}{'wrong':>6}"
+                  f"{'in20%':>7}{'stay20':>7}{'err%':>7}{'errI%':>7}{'bias':>8}{'release':>8}")
+            for r in rows[name]:
+                det = "on" if r["detect_was_on"] else _s(r["detect"])
+                print(f"{r['seed']:>6}{r['rotor']:>6}{r['at']:>7.1f}{r['gamma']:>6.2f}{det:>8}{_s(r['isolate']):>8}"
+                      f"{len(r['wrong']):>6}{_s(r['within20']):>7}{_s(r['stays20']):>7}"
+                      f"{100 * r['err_all']:>7.1f}"
+                      f"{_s(None if r['err_iso'] is None else 100 * r['err_iso'], '{:.1f}'):>7}"
+                      f"{_s(r['bias'], '{:+.4f}'):>8}{_s(r['release']):>8}")
+        rows[name + "_table7"] = identification_table(flights)
+    summary(rows)
+    return 0
+
+
+def _stat(xs: list[float | None]) -> str:
+    ok = [x for x in xs if x is not None]
+    if not ok:
+        return f"-/{len(xs)}"
+    miss = len(xs) - len(ok)
+    return f"{np.mean(ok):.3f}/{np.max(ok):.3f}" + (f" ({miss} miss)" if miss else "")
+
+
+def summary(rows: dict[str, list[dict[str, Any]]]) -> None:
+    """Per fault of the scenario, both diagnosers: mean/max over seeds."""
+    print("\nPer fault (mean/max over seeds, s; err%: mean |gamma_hat - gamma| / gamma over the fault window; "
+          "Tab7%: Table 7's Mean-e% (RMS index (48), 1 s); wrong: wrong-rotor alarms in the window)")
+    print(f"{'fault':<16}{'diagnoser':<11}{'detect':>18}{'isolate':>18}{'wrong':>6}{'in 20 %':>18}{'err%':>7}"
+          f"{'Tab7%':>7}{'bias':>8}{'release':>18}")
+    keys = sorted({(r["rotor"], r["at"], r["gamma"]) for r in rows["thesis"]}, key=lambda k: (k[1], k[0]))
+    for rotor, at, gamma in keys:
+        for name in ("thesis", "sequential"):
+            rs = [r for r in rows[name] if r["rotor"] == rotor and r["at"] == at]
+            t7 = [x for x in rows[name + "_table7"] if x["rotor"] == rotor and abs(float(x["window"][1:].split(",")[0])
+                                                                                  - at) < 0.6]
+            det = [None if r["detect_was_on"] else r["detect"] for r in rs]
+            print(f"{f'r{rotor} {100 * gamma:.0f}% @{at:.0f}s':<16}{name:<11}{_stat(det):>18}"
+                  f"{_stat([r['isolate'] for r in rs]):>18}{sum(len(r['wrong']) for r in rs):>6}"
+                  f"{_stat([r['within20'] for r in rs]):>18}{100 * np.mean([r['err_all'] for r in rs]):>7.1f}"
+                  f"{(t7[0]['percent'] if t7 else float('nan')):>7.1f}"
+                  f"{np.mean([r['bias'] for r in rs if r['bias'] is not None] or [np.nan]):>+8.4f}"
+                  f"{_stat([r['release'] for r in rs]) if any(r['end'] is not None for r in rs) else '-':>18}")
+    for name in ("thesis", "sequential"):
+        fa = rows[name + "_fa"]
+        listed = [f"r{r} {x:.2f}s" for x_ in fa for r, x in x_["fa_list"]]
+        if listed:
+            print(f"  {name}: false alarms at " + ", ".join(listed[:20]))
+        print(f"  {name}: false alarms (A_i rising while gamma_i = 0, wrong-rotor alarms included) "
+              f"{sum(x['false_alarms'] for x in fa)}, false detections {sum(x['false_det'] for x in fa)}, "
+              f"dropouts {sum(x['dropouts'] for x in fa)}")
+
+
+def false_alarms(folder: Path, sets: dict[str, Any], jobs: int = 1) -> int:
+    """Fault-free recordings: false alarms and detections of both diagnosers, and the largest CUSUM sum."""
+    recs = load(folder)
+    settings = sequential_settings(recs[0]["meta"]["scenario"], sets)
+    with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
+        seq = list(pool.map(replay_sequential, recs, [settings] * len(recs)))
+        thesis = list(pool.map(replay_thesis, recs))
+    for name, flights in (("thesis", thesis), ("sequential", seq)):
+        sc = [score_flight(f) for f in flights]
+        first = [f"seed {f.seed} r{r} {x:.1f}s" for f, s in zip(flights, sc, strict=True) for r, x in s["false_alarms"]]
+        print(f"{name}: {len(flights)} flights, false alarms {sum(len(s['false_alarms']) for s in sc)} "
+              f"({', '.join(first[:12])}), false detections {sum(len(s['false_detections']) for s in sc)}")
+    return 0
+
+
+def parse_sets(items: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        out[key] = json.loads(value)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python3 -m qfc.diagnosers.sequential_study", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("record")
+    r.add_argument("scenario")
+    r.add_argument("--seeds", type=int, default=5)
+    r.add_argument("--seed0", type=int, default=1)
+    r.add_argument("--out", type=Path, required=True)
+    r.add_argument("--jobs", type=int, default=1)
+    c = sub.add_parser("calibrate")
+    c.add_argument("folders", type=Path, nargs="+")
+    c.add_argument("--margin", type=float, default=0.5)
+    c.add_argument("--set", nargs="*", default=[])
+    m = sub.add_parser("compare")
+    m.add_argument("folder", type=Path)
+    m.add_argument("--set", nargs="*", default=[])
+    m.add_argument("--jobs", type=int, default=1)
+    m.add_argument("--full", action="store_true")
+    f = sub.add_parser("false-alarms")
+    f.add_argument("folder", type=Path)
+    f.add_argument("--set", nargs="*", default=[])
+    f.add_argument("--jobs", type=int, default=1)
+    a = ap.parse_args(argv)
+    if a.cmd == "record":
+        a.out.mkdir(parents=True, exist_ok=True)
+        seeds = list(range(a.seed0, a.seed0 + a.seeds))
+        print(f"recording {a.scenario}, seeds {seeds[0]}..{seeds[-1]} -> {a.out}", flush=True)
+        with ProcessPoolExecutor(max_workers=max(1, a.jobs)) as pool:
+            for line in pool.map(record_one, [a.scenario] * len(seeds), seeds, [a.out] * len(seeds)):
+                print(f"  {line}", flush=True)
+        return 0
+    if a.cmd == "calibrate":
+        recs = [rec for folder in a.folders for rec in load(folder)]
+        if any(np.any(rec["gamma"] > 0) for rec in recs):
+            print("calibration needs fault-free recordings", file=sys.stderr)
+            return 2
+        settings = sequential_settings(recs[0]["meta"]["scenario"], parse_sets(a.set))
+        res = calibrate(recs, settings, a.margin)
+        print(json.dumps(res, indent=1))
+        return 0
+    if a.cmd == "compare":
+        return compare(a.folder, parse_sets(a.set), a.jobs, a.full)
+    return false_alarms(a.folder, parse_sets(a.set), a.jobs)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
+
+__all__ = ["record_one", "load", "compare", "onset_metrics", "windows"]

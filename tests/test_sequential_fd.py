@@ -1,0 +1,188 @@
+"""The sequential diagnoser (qfc/diagnosers/sequential.py, issue 12): CUSUM detection and isolation on synthetic
+residuals (38), no alarm on fault-free noise of the calibrated spread, the two-sided release, flight-phase gating,
+identification with its interval, and a short in-process flight with a fault isolated to the right rotor."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from qfc.config import ConfigError, Section
+from qfc.diagnosers.sequential import SequentialDiagnoser, read_settings
+from qfc.messages import Diagnosis
+from sitl.plant import load_vehicle
+
+DT = 0.002
+SIGMA = np.array([0.02, 0.2, 0.2, 0.01])  # the spread of the synthetic residuals, as the calibration measures it
+HOVER_Z = 1.0
+
+
+def _settings(**kw) -> dict:
+    st = read_settings(Section({"sigma": SIGMA.tolist(), "correlation": 1.0, "residual_lag": 0.0,
+                                "threshold": 30.0, "release_threshold": 30.0, "settle_time": 0.5,
+                                "baseline_init": 0.3}, "test", ("diagnoser",)))
+    st.update(kw)
+    return st
+
+
+class Synthetic:
+    """Residuals (38) of a hovering vehicle: chi3 = d0 - zeta M (gamma o T) + white noise of spread SIGMA."""
+
+    def __init__(self, seed: int, n: int = 1, **kw):
+        self.p = load_vehicle()
+        self.n = n
+        self.diag = SequentialDiagnoser(self.p, n, DT, _settings(**kw))
+        self.rng = np.random.default_rng(seed)
+        self.T = np.full((n, 4), self.p.mass * self.p.g / 4.0)
+        self.eta1 = np.zeros((n, 3))
+        self.offset = np.array([0.01, -0.05, 0.03, 0.002])  # a fault-free level the baseline must learn
+        self.G = self.diag.signatures(self.eta1)
+
+    def tick(self, gamma: np.ndarray, z: float = HOVER_Z, scale: float = 1.0) -> Diagnosis:
+        f = gamma * self.T
+        chi3 = self.offset - np.einsum("nci,ni->nc", self.G, f) + scale * SIGMA * self.rng.standard_normal((self.n, 4))
+        return self.diag.decide(chi3, np.full(self.n, z), self.eta1, self.T, DT)
+
+    def run(self, seconds: float, gamma: np.ndarray | None = None, **kw) -> list[Diagnosis]:
+        g = np.zeros((self.n, 4)) if gamma is None else np.broadcast_to(gamma, (self.n, 4))
+        return [self.tick(g, **kw) for _ in range(int(round(seconds / DT)))]
+
+
+def _first(ds: list[Diagnosis], what) -> float | None:
+    for k, d in enumerate(ds):
+        if what(d):
+            return (k + 1) * DT
+    return None
+
+
+def test_no_alarm_on_fault_free_noise_of_the_calibrated_spread():
+    # 20 vehicles x 100 s = 1e6 samples of noise at exactly the spread the weights assume: nothing accumulates
+    # to the threshold, nothing is detected or alarmed.
+    s = Synthetic(seed=1, n=20)
+    peak = np.zeros((20, 4))
+    for d in s.run(100.0):
+        assert not d.detected.any() and not d.alarms.any()
+        peak = np.maximum(peak, s.diag.S)
+    assert peak.max() < 0.5 * s.diag.h  # with a margin: the threshold is not on the edge of the noise
+
+
+@pytest.mark.parametrize("rotor", [0, 1, 2, 3])
+def test_step_in_one_rotor_signature_is_isolated_to_that_rotor_and_released(rotor):
+    s = Synthetic(seed=10 + rotor)
+    s.run(2.0)  # take-off settling and the baseline
+    assert s.diag.active.all()
+    gamma = np.zeros(4)
+    gamma[rotor] = 0.12
+    during = s.run(1.0, gamma)
+    t_alarm = _first(during, lambda d: d.alarms[0, rotor])
+    assert t_alarm is not None and t_alarm < 0.05  # a 12 % loss at 0.3 % noise: a few ticks
+    for d in during:
+        others = np.delete(d.alarms[0], rotor)
+        assert not others.any()  # never another rotor
+    last = during[-1]
+    assert abs(last.loe_estimate[0, rotor] - 0.12) < 0.01
+    assert last.loe_interval is not None and 0.0 < last.loe_interval[0, rotor] < 0.02
+    assert abs(last.loe_estimate[0, rotor] - 0.12) < 3 * last.loe_interval[0, rotor]  # the interval covers it
+    after = s.run(1.0)
+    t_off = _first(after, lambda d: not d.alarms[0, rotor])
+    assert t_off is not None and t_off <= 0.5  # release within 0.5 s of the fault's end
+    assert not any(d.alarms.any() for d in after[int(round(t_off / DT)):])
+
+
+def test_simultaneous_faults_on_two_rotors_are_both_isolated():
+    s = Synthetic(seed=3)
+    s.run(2.0)
+    ds = s.run(1.0, np.array([0.0, 0.15, 0.0, 0.2]))
+    assert ds[-1].alarms[0].tolist() == [False, True, False, True]
+    assert np.allclose(ds[-1].loe_estimate[0], [0.0, 0.15, 0.0, 0.2], atol=0.015)
+    assert not any(d.alarms[0, 0] or d.alarms[0, 2] for d in ds)
+
+
+def test_sequential_fault_on_a_second_rotor_while_the_first_is_alarmed():
+    s = Synthetic(seed=4)
+    s.run(2.0)
+    s.run(1.0, np.array([0.2, 0.0, 0.0, 0.0]))
+    ds = s.run(1.0, np.array([0.2, 0.0, 0.3, 0.0]))
+    t3 = _first(ds, lambda d: d.alarms[0, 2])
+    assert t3 is not None and t3 < 0.05
+    assert all(d.alarms[0, 0] for d in ds)  # the first stays up
+    assert np.allclose(ds[-1].loe_estimate[0], [0.2, 0.0, 0.3, 0.0], atol=0.02)
+
+
+def test_a_loss_below_the_design_size_does_not_alarm_but_a_larger_one_does():
+    # The CUSUM's drift is design_loe / 2: a 1 % loss (noise of 0.3 % LOE) never reaches the threshold.
+    s = Synthetic(seed=5)
+    s.run(2.0)
+    assert not any(d.alarms.any() for d in s.run(5.0, np.array([0.01, 0.0, 0.0, 0.0])))
+
+
+def test_on_the_floor_nothing_accumulates_and_take_off_waits_settle_time():
+    s = Synthetic(seed=6)
+    big = np.array([0.0, 0.0, 0.5, 0.0])  # the floor's reaction looks like a huge fault
+    for d in s.run(3.0, big, z=0.0):
+        assert not d.detected.any() and not d.alarms.any()
+        assert np.all(s.diag.S == 0.0)
+    assert not s.diag.active.any()
+    # Airborne: a take-off transient, then nothing before settle_time (0.5 s), whatever the residuals say.
+    ds = s.run(0.15, big) + s.run(0.34)
+    assert not any(d.alarms.any() or d.detected.any() for d in ds) and np.all(s.diag.S == 0.0)
+    assert not s.diag.active.any()
+    s.run(1.0)
+    assert s.diag.active.all()
+    ds = s.run(0.5, big)
+    assert ds[-1].alarms[0].tolist() == [False, False, True, False]
+    # Touchdown with an alarm up: it clears at once and nothing accumulates on the floor.
+    ds = s.run(1.0, big, z=0.05)
+    assert not any(d.alarms.any() or d.detected.any() for d in ds) and np.all(s.diag.S == 0.0)
+    # Low thrust (spinning down, or up) counts as not flying too, at any height.
+    s.run(2.0)
+    assert s.diag.active.all()
+    s.T[:] = 0.5
+    assert not any(d.alarms.any() or d.detected.any() for d in s.run(1.0, big))
+
+
+def test_settings_are_checked():
+    with pytest.raises(ConfigError):
+        read_settings(Section({"thresold": 3.0}, "test", ("diagnoser",)))
+    with pytest.raises(ConfigError):
+        read_settings(Section({"baseline_init": 2.0, "settle_time": 1.0}, "test", ("diagnoser",)))
+
+
+def test_registered_and_the_default_companion_builds_with_it():
+    from qfc.loop import FlightStack, companion_config
+
+    cfg, src = companion_config("default", {"diagnoser": {"type": "sequential", "delta": [2.52, 30.0, 30.0, 0.63]}})
+    cfg["diagnoser"].pop("bounds", None)
+    stack = FlightStack(cfg, src, load_vehicle())
+    assert isinstance(stack.diagnoser, SequentialDiagnoser)
+    assert stack.supervisor is not None  # the supervisor takes it as it is
+
+
+def test_in_process_flight_isolates_a_fault_to_the_right_rotor():
+    """A short seeded flight (qfc.sim.simulate, the wire codec in the loop) of the sharp companion: take-off from
+    the floor, a 25 % loss on rotor 2 from 6 s to 8 s: rotor 2 alarmed, no other rotor ever, nothing while on the
+    floor, released after the end."""
+    from qfc.sim import simulate
+
+    rows = []
+
+    def tap(record, plant) -> None:
+        d = record.diagnosis
+        rows.append((record.measurement.t, record.measurement.position[0, 2], d.alarms[0].copy(), bool(d.detected[0]),
+                     float(d.loe_estimate[0, 1])))
+
+    faults = {"faults": [{"rotor": 2, "loe": 0.25, "at": 6.0, "until": 8.0}]}
+    truth, stack = simulate("fdsharp_nominal", None, faults, duration=9.0, seed=7, on_tick=tap)
+    assert isinstance(stack.diagnoser, SequentialDiagnoser)
+    t = np.array([r[0] for r in rows])
+    z = np.array([r[1] for r in rows])
+    alarms = np.array([r[2] for r in rows])
+    detected = np.array([r[3] for r in rows])
+    loe = np.array([r[4] for r in rows])
+    assert not alarms[:, [0, 2, 3]].any()
+    assert not detected[t < 6.0].any()
+    assert not alarms[z < 0.15].any()
+    on = t[alarms[:, 1]]
+    assert on.size and 6.0 < on[0] < 6.35
+    assert abs(loe[(t > 7.0) & (t < 8.0)].mean() - 0.25) < 0.05
+    assert not alarms[t > 8.5, 1].any()

@@ -12,7 +12,7 @@ override it).
   the normal class. Needs CAP_SYS_NICE (or root); where the OS refuses, the loop runs in the normal class and
   says so once. Why it is on by default: at load 25-29 on 2 cores (other work), a real-time hover in the normal
   class flew away (10 m; the starved loop skipped most poses) in 2 of 2 half-second pose dropouts, while a 30 min
-  real-time hover at priority 10 under the same load stayed within 0.685-0.710 m (tools/soak.py).
+  real-time hover at priority 10 under the same load stayed within 0.68-0.71 m (tools/soak.py).
 - ``cpu``: pin the process to this CPU (-1, the default: any). Where the OS refuses, as above.
 """
 

@@ -29,13 +29,11 @@ from typing import Any
 
 import numpy as np
 
-from qfc.actuators import RotorModel
 from qfc.config import ConfigError, Section
 from qfc.diagnosers.bounds import Calibration, check_settings, flatten, load_calibration, observed_extremes, widen
-from qfc.diagnosers.campaign import Flight, scenario_companion
+from qfc.diagnosers.campaign import Flight, recorded_ticks, replay_flight, scenario_companion
 from qfc.diagnosers.fd import FaultDiagnoser, ResidualMonitor, read_settings
 from qfc.diagnosers.report import report_flights, settings_text
-from qfc.messages import Measurement
 from qfc.model import load_vehicle
 
 TRUTH_KEYS = ("phi", "theta", "T_cmd1", "T_cmd2", "T_cmd3", "T_cmd4")
@@ -88,11 +86,7 @@ def load_recordings(folder: Path) -> list[dict[str, Any]]:
 
 def ticks(rec: dict[str, Any]):
     """(Measurement, expected thrust) per tick: the companion's rotor model replayed over the commands."""
-    meta = rec["meta"]
-    model = RotorModel(1, meta["rotor_bandwidth"])
-    for row in rec["inputs"]:
-        yield Measurement(row[0], row[None, 1:4], row[None, 4:7]), model.thrust.copy()
-        model.step(row[None, 7:11], meta["dt"])
+    return recorded_ticks(rec["inputs"], rec["meta"]["rotor_bandwidth"], rec["meta"]["dt"])
 
 
 def calibrate_from(folder: Path, settings: dict[str, Any], margin: float, p) -> Calibration:
@@ -112,21 +106,9 @@ def calibrate_from(folder: Path, settings: dict[str, Any], margin: float, p) -> 
 
 
 def replay_one(rec: dict[str, Any], settings: dict[str, Any], cal: Calibration) -> Flight:
-    p = load_vehicle()
     dt = rec["meta"]["dt"]
-    diag = FaultDiagnoser(p, 1, dt, settings, cal)
-    n = len(rec["inputs"])
-    cols = {k: np.zeros((n, 4)) for k in ("residuals", "filtered", "fault_estimate", "loe_estimate")}
-    alarms, detected = np.zeros((n, 4), dtype=bool), np.zeros(n, dtype=bool)
-    start = time.perf_counter()
-    for k, (meas, thrust) in enumerate(ticks(rec)):
-        d = diag.step(meas, None, thrust, dt)
-        for name, arr in cols.items():
-            arr[k] = getattr(d, name)[0]
-        alarms[k], detected[k] = d.alarms[0], d.detected[0]
-    return Flight(rec["meta"]["seed"], rec["inputs"][:, 0], cols["residuals"], cols["filtered"], detected, alarms,
-                  cols["fault_estimate"], cols["loe_estimate"], rec["gamma"], rec["truth"],
-                  time.perf_counter() - start)
+    return replay_flight(FaultDiagnoser(load_vehicle(), 1, dt, settings, cal), rec["inputs"],
+                         rec["meta"]["rotor_bandwidth"], dt, rec["meta"]["seed"], rec["gamma"], rec["truth"])
 
 
 def parse_sets(items: list[str]) -> dict[str, Any]:

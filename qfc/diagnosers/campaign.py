@@ -88,6 +88,37 @@ def fly(scenario: str, seed: int, overrides: dict[str, Any] | None = None, durat
                   trim.summary() if trim is not None and trim.enabled else None)
 
 
+def recorded_ticks(inputs: np.ndarray, bandwidth: float, dt: float):
+    """(Measurement, expected thrust) per tick of recorded diagnoser inputs (rows: t, position (3), eta1 (3),
+    commanded thrust (4), as tools/fd_tune.py records them): the companion's rotor model replayed over the
+    commands, as the loop feeds a diagnoser."""
+    from qfc.actuators import RotorModel
+    from qfc.messages import Measurement
+
+    model = RotorModel(1, bandwidth)
+    for row in inputs:
+        yield Measurement(row[0], row[None, 1:4], row[None, 4:7]), model.thrust.copy()
+        model.step(row[None, 7:11], dt)
+
+
+def replay_flight(diag: Any, inputs: np.ndarray, bandwidth: float, dt: float, seed: int, gamma: np.ndarray,
+                  truth: dict[str, np.ndarray]) -> Flight:
+    """Run a one-vehicle diagnoser over recorded inputs (:func:`recorded_ticks`) into a :class:`Flight` scored
+    against the recording's truth ``gamma``: the same diagnosis the recorded flight's companion would have made,
+    since a companion without a supervisor never acts on it."""
+    n = len(inputs)
+    cols = {k: np.zeros((n, 4)) for k in ("residuals", "filtered", "fault_estimate", "loe_estimate")}
+    alarms, detected = np.zeros((n, 4), dtype=bool), np.zeros(n, dtype=bool)
+    start = time.perf_counter()
+    for k, (meas, thrust) in enumerate(recorded_ticks(inputs, bandwidth, dt)):
+        d = diag.step(meas, None, thrust, dt)
+        for name, arr in cols.items():
+            arr[k] = getattr(d, name)[0]
+        alarms[k], detected[k] = d.alarms[0], d.detected[0]
+    return Flight(seed, inputs[:, 0], cols["residuals"], cols["filtered"], detected, alarms, cols["fault_estimate"],
+                  cols["loe_estimate"], gamma, truth, time.perf_counter() - start)
+
+
 def _fly_star(args: tuple) -> Flight:
     return fly(*args)
 

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from qfc.config import Section
-from qfc.diagnosers.campaign import Flight, scenario_companion
+from qfc.diagnosers.campaign import Flight, replay_flight, scenario_companion
 from qfc.diagnosers.report import identification_table, score_flight, windows
 from qfc.diagnosers.sequential import SequentialDiagnoser, calibrate, read_settings, replay
 
@@ -99,11 +99,9 @@ def replay_sequential(rec: dict[str, Any], settings: dict[str, Any]) -> Flight:
 
 
 def replay_thesis(rec: dict[str, Any]) -> Flight:
-    from qfc.actuators import RotorModel
     from qfc.diagnosers.bounds import load_calibration
     from qfc.diagnosers.fd import FaultDiagnoser
     from qfc.diagnosers.fd import read_settings as fd_settings
-    from qfc.messages import Measurement
     from qfc.model import load_vehicle
 
     table = scenario_companion(THESIS_SCENARIO)["diagnoser"]
@@ -111,20 +109,7 @@ def replay_thesis(rec: dict[str, Any]) -> Flight:
     cal = load_calibration(table["bounds"], THESIS_SCENARIO)
     dt = rec["dt"]
     diag = FaultDiagnoser(load_vehicle(), 1, dt, settings, cal)
-    model = RotorModel(1, rec["bandwidth"])
-    n = len(rec["inputs"])
-    cols = {k: np.zeros((n, 4)) for k in ("residuals", "filtered", "fault_estimate", "loe_estimate")}
-    alarms, detected = np.zeros((n, 4), dtype=bool), np.zeros(n, dtype=bool)
-    start = time.perf_counter()
-    for k, row in enumerate(rec["inputs"]):
-        d = diag.step(Measurement(row[0], row[None, 1:4], row[None, 4:7]), None, model.thrust.copy(), dt)
-        model.step(row[None, 7:11], dt)
-        for name, arr in cols.items():
-            arr[k] = getattr(d, name)[0]
-        alarms[k], detected[k] = d.alarms[0], d.detected[0]
-    return Flight(rec["meta"]["seed"], rec["inputs"][:, 0], cols["residuals"], cols["filtered"], detected, alarms,
-                  cols["fault_estimate"], cols["loe_estimate"], rec["gamma"], rec["truth"],
-                  time.perf_counter() - start)
+    return replay_flight(diag, rec["inputs"], rec["bandwidth"], dt, rec["meta"]["seed"], rec["gamma"], rec["truth"])
 
 
 def onset_metrics(f: Flight) -> list[dict[str, Any]]:

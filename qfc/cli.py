@@ -250,8 +250,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
                 sub.add_parser(name, help=text)
     else:
         from qfc.controllers.aem_synthesis import add_synth_parser
-        from qfc.controllers.compare import add_compare_parser
         from qfc.studies.bench import add_bench_parser
+        from qfc.studies.compare import add_compare_parser
         from qfc.studies.fac import add_fac_parser
         from qfc.studies.ftc import add_ftc_parser
 
@@ -431,7 +431,7 @@ def vehicle_list(text: str) -> list[int]:
 
 
 def cmd_calibrate(args) -> int:
-    from qfc.diagnosers.campaign import calibrate
+    from qfc.studies.fd_flights import calibrate
 
     return calibrate(args.scenario, args.flights, args.seed0, args.margin, args.out, args.jobs, args.duration,
                      args.vehicles)
@@ -439,12 +439,12 @@ def cmd_calibrate(args) -> int:
 
 def cmd_report(args) -> int:
     if args.report == "fd":
-        from qfc.diagnosers.report import report_fd
+        from qfc.studies.fd_report import report_fd
 
         return report_fd(args.scenario, list(range(args.seed0, args.seed0 + args.seeds)), args.duration,
                          args.jobs, None if args.no_plots else args.out or True, args.vehicles)
     if args.report == "compare":
-        from qfc.controllers.compare import run_compare
+        from qfc.studies.compare import run_compare
 
         return run_compare(args)
     if args.report == "fac":

@@ -1,4 +1,4 @@
-"""Performance indices of the thesis, computed from the plant's ground-truth log.
+"""Performance indices of the thesis, computed from the plant's ground-truth log, and event times of flags.
 
 RMS index (21): F_RMS(t) = ( (1/DeltaT) int_{t-DeltaT}^{t} ||F(s)||^2 ds )^(1/2), DeltaT = 2 s, and its
 min / mean / max from the take-off time t_o = 5 s on (Table 5). Averaging over n_t trials follows (20):
@@ -56,3 +56,24 @@ def format_table(table: dict[str, dict[str, float]], title: str = "") -> str:
         lines.append(f"{axis:<6}{row['min']:>12.5f}{row['mean']:>12.5f}{row['max']:>12.5f}{row['rms']:>12.5f}"
                      f"  {unit}")
     return "\n".join(lines)
+
+
+def windows(t: np.ndarray, active: np.ndarray) -> list[tuple[float, float | None]]:
+    """[start, end) intervals where ``active`` holds; end None if it still holds at the last sample."""
+    edges = np.diff(np.concatenate([[0], active.astype(np.int8), [0]]))
+    starts = np.flatnonzero(edges == 1)
+    ends = np.flatnonzero(edges == -1)
+    return [(float(t[s]), float(t[e]) if e < len(t) else None) for s, e in zip(starts, ends, strict=True)]
+
+
+def first_after(t: np.ndarray, flag: np.ndarray, t0: float, value: bool = True) -> float | None:
+    idx = np.flatnonzero((t >= t0) & (flag == value))
+    return float(t[idx[0]]) if idx.size else None
+
+
+def rising(t: np.ndarray, flag: np.ndarray) -> np.ndarray:
+    return t[1:][(~flag[:-1]) & flag[1:]]
+
+
+def falling(t: np.ndarray, flag: np.ndarray) -> np.ndarray:
+    return t[1:][flag[:-1] & (~flag[1:])]

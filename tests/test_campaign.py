@@ -47,16 +47,16 @@ def test_plan_and_chunks() -> None:
 
 
 def test_rows_match_single_flights(local) -> None:
-    """Each row equals the single flight of its seed, flown through the wire codec (qfc.diagnosers.campaign.fly,
+    """Each row equals the single flight of its seed, flown through the wire codec (qfc.studies.fd_flights.fly,
     qfc report fd's own flights) and scored from the full series: RMS (qfc.metrics.index_table), peak error,
-    tilt (qfc.studies.flights.lost's), and every fault-diagnosis score (qfc.diagnosers.report.score_flight)."""
+    tilt (qfc.studies.flights.lost's), and every fault-diagnosis score (qfc.studies.fd_report.score_flight)."""
     from qfc.config import Section
-    from qfc.diagnosers.campaign import fly
-    from qfc.diagnosers.report import score_flight
     from qfc.loop import companion_config
     from qfc.metrics import index_table, tracking_errors
     from qfc.registry import build
     from qfc.scenario import load_scenario
+    from qfc.studies.fd_flights import fly
+    from qfc.studies.fd_report import score_flight
 
     spec, result, _ = local
     assert [r["flight"] for r in result.rows] == [0, 1, 2, 3]

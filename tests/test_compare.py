@@ -1,4 +1,4 @@
-"""`qfc report compare` (qfc/controllers/compare.py): a short run (2 trials) whose table has a row per
+"""`qfc report compare` (qfc/studies/compare.py): a short run (2 trials) whose table has a row per
 controller, PNG plots, and the averaging over trials of (20)."""
 
 from __future__ import annotations
@@ -8,8 +8,8 @@ import pytest
 
 from qfc.cli import main
 from qfc.config import ConfigError
-from qfc.controllers.compare import ControllerEntry, Trial, load_spec, summarize
 from qfc.metrics import AXES
+from qfc.studies.compare import ControllerEntry, Trial, load_spec, summarize
 
 CONTROLLERS = ("pid", "sta", "ctc", "stsmc", "ntsmc", "aem", "aem_fast")
 
@@ -62,7 +62,7 @@ def test_summary_averages_the_index_over_trials_before_min_mean_max():
 
 
 def test_unknown_controller_in_only_is_refused():
-    from qfc.controllers.compare import run_campaign
+    from qfc.studies.compare import run_campaign
 
     with pytest.raises(ConfigError, match="unknown controller"):
         run_campaign(load_spec(), 1, 1.0, only=["lqr"])

@@ -9,10 +9,10 @@ import pytest
 
 from qfc.actuators import RotorModel
 from qfc.config import Section, load_toml
-from qfc.controllers.compare import load_spec
 from qfc.loop import FlightStack, companion_config
 from qfc.messages import AttitudeReference, Measurement, StateEstimate
 from qfc.model import mixer_matrix, w_eta
+from qfc.studies.compare import load_spec
 
 DT = 0.002
 SPEC = load_spec()

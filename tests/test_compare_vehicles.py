@@ -9,7 +9,7 @@ import pytest
 
 from qfc.cli import main
 from qfc.config import ConfigError
-from qfc.controllers.compare import THESIS_TABLE_5, load_spec, parse_draws, plant_overrides, run_campaign
+from qfc.studies.compare import THESIS_TABLE_5, load_spec, parse_draws, plant_overrides, run_campaign
 
 SPEC = """
 [compare]

@@ -10,10 +10,10 @@ import pytest
 from qfc.cli import main
 from qfc.config import ConfigError
 from qfc.diagnosers.bounds import load_calibration
-from qfc.diagnosers.campaign import fly
 from qfc.loop import FlightStack, companion_config
 from qfc.scenario import load_scenario
 from qfc.sim import simulate
+from qfc.studies.fd_flights import fly
 
 ONSET, END = 8.0, 14.0
 
@@ -61,7 +61,7 @@ def test_diagnoser_refuses_bounds_calibrated_with_other_settings(params):
 
 
 def test_bounds_warn_when_the_companion_differs(params, capsys):
-    from qfc.diagnosers.campaign import scenario_companion
+    from qfc.studies.fd_flights import scenario_companion
 
     cfg = scenario_companion("fd_nominal")  # the companion helix47_gusts was calibrated with
     assert FlightStack(cfg, "fd_nominal", params).warnings == []

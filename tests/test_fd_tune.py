@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from qfc.diagnosers.bounds import load_calibration
-from qfc.diagnosers.campaign import diagnoser_settings, fly
+from qfc.studies.fd_flights import diagnoser_settings, fly
 
 ROOT = Path(__file__).resolve().parents[1]
 spec = importlib.util.spec_from_file_location("fd_tune", ROOT / "tools" / "fd_tune.py")

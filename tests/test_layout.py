@@ -26,14 +26,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("qfc", "sitl")
 
-# Lazy-import circles still there, each with why. report.windows is used by figures.save_figures and
-# report.report_fd draws with figures: moving ``windows`` out of qfc/diagnosers/report.py breaks it (with the move
-# of the studies to qfc/studies/, issue 13 "Layout"). Remove an entry when its circle is gone.
-KNOWN_LAZY_CYCLES = [
-    {"qfc.diagnosers.figures", "qfc.diagnosers.report"},
-]
+# Lazy-import circles still there, each with why. Remove an entry when its circle is gone.
+KNOWN_LAZY_CYCLES: list[set[str]] = []
 # Modules (or packages: every module under them) that may import sitl: they fly the plant in-process.
-HARNESSES = ("qfc.cli", "qfc.demo", "qfc.sim", "qfc.studies", "qfc.controllers.compare")
+HARNESSES = ("qfc.cli", "qfc.demo", "qfc.sim", "qfc.studies")
+# The per-tick packages: the modules the loop runs every tick. They never import a study, a flight or the CLI.
+PER_TICK = ("qfc.observers", "qfc.diagnosers", "qfc.supervisor", "qfc.controllers", "qfc.allocation", "qfc.loop")
 ENTRY_POINTS = {"qfc.__main__"}  # may import qfc.cli
 
 
@@ -188,6 +186,14 @@ def test_what_sitl_imports_never_imports_sitl() -> None:
     assert used, "sitl imports qfc's foundations"
     assert not [m for m in used if under(m, HARNESSES)]
     assert [line for m in sorted(used) for line in where(m, ("sitl",))] == []
+
+
+def test_per_tick_modules_never_import_the_studies() -> None:
+    """controllers/ holds control laws, diagnosers/ diagnosers: flights, campaigns, scoring and reports live in
+    qfc.studies, which imports them and never the other way round."""
+    offenders = [line for m in imports() if under(m, PER_TICK)
+                 for line in where(m, ("qfc.studies", "qfc.sim", "qfc.demo", "qfc.cli"))]
+    assert offenders == []
 
 
 def test_the_loop_never_imports_the_ground_station() -> None:

@@ -16,10 +16,10 @@ import pytest
 from qfc.cli import vehicle_list
 from qfc.config import ConfigError, Section
 from qfc.diagnosers.bounds import check_settings, load_calibration
-from qfc.diagnosers.campaign import diagnoser_settings, flight_plan, fly, vehicles_text
 from qfc.diagnosers.fd import Trim, arm_time, read_settings
 from qfc.diagnosers.isolation import identification_matrix
 from qfc.model import load_vehicle, mixer_matrix
+from qfc.studies.fd_flights import diagnoser_settings, flight_plan, fly, vehicles_text
 from sitl.vehicle import VehicleSpread, draw_vehicles
 
 DRAW = 3  # the lab draw whose trim looked like a 5-6 % loss on rotor 4 (docs/realism.md)

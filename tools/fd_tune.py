@@ -31,10 +31,10 @@ import numpy as np
 
 from qfc.config import ConfigError, Section
 from qfc.diagnosers.bounds import Calibration, check_settings, flatten, load_calibration, observed_extremes, widen
-from qfc.diagnosers.campaign import Flight, recorded_ticks, replay_flight, scenario_companion
 from qfc.diagnosers.fd import FaultDiagnoser, ResidualMonitor, read_settings
-from qfc.diagnosers.report import report_flights, settings_text
 from qfc.model import load_vehicle
+from qfc.studies.fd_flights import Flight, recorded_ticks, replay_flight, scenario_companion
+from qfc.studies.fd_report import report_flights, settings_text
 
 TRUTH_KEYS = ("phi", "theta", "T_cmd1", "T_cmd2", "T_cmd3", "T_cmd4")
 

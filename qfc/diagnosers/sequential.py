@@ -73,7 +73,7 @@ Notation, per vehicle and tick k (residual channels c = z, phi, theta, psi; roto
    initialised as the mean of chi3) and touching down (the moment it is no longer airborne) nothing
    accumulates and nothing is alarmed: S, R, the alarms, gamma_hat and b are reset.
 
-Calibration (:func:`calibrate`, ``python3 -m qfc.diagnosers.sequential_study calibrate``): fault-free flights,
+Calibration (qfc.studies.fd_sequential.calibrate, ``python3 -m qfc.studies.fd_sequential calibrate``): fault-free flights,
 seeds apart from every evaluation seed: s_c the RMS of e over the active ticks; c from the variance of 0.5 s means
 of x against var x / n; h = release_threshold = (1 + margin) x the largest S_j seen.
 """
@@ -379,78 +379,4 @@ class SequentialDiagnoser:
         self.last_zero[v, others] = self.tick
 
 
-# --- calibration -------------------------------------------------------------------------------------------
-
-
-def replay(diag: SequentialDiagnoser, inputs: np.ndarray, bandwidth: float, dt: float,
-           record: bool = True) -> dict[str, np.ndarray]:
-    """Run ``diag`` (one vehicle) over recorded diagnoser inputs (rows t, position (3), eta1 (3), commanded
-    thrust (4); the companion's rotor model gives the expected thrust), as tools/fd_tune.py records them."""
-    from qfc.actuators import RotorModel
-
-    model = RotorModel(1, bandwidth)
-    n = len(inputs)
-    out = {k: np.zeros((n, 4)) for k in ("e", "S", "x", "var", "loe", "interval", "gamma")}
-    out["alarms"] = np.zeros((n, 4), dtype=bool)
-    out["detected"] = np.zeros(n, dtype=bool)
-    out["active"] = np.zeros(n, dtype=bool)
-    for k, row in enumerate(inputs):
-        meas = Measurement(row[0], row[None, 1:4], row[None, 4:7])
-        d = diag.step(meas, None, model.thrust.copy(), dt)
-        model.step(row[None, 7:11], dt)
-        if record:
-            out["e"][k] = d.filtered[0]
-            out["S"][k] = diag.statistic[0]
-            out["x"][k] = diag.x_last[0]
-            out["var"][k] = diag.var_last[0]
-            out["loe"][k] = d.loe_estimate[0]
-            out["interval"][k] = d.loe_interval[0]
-            out["gamma"][k] = diag.gamma[0]
-            out["alarms"][k] = d.alarms[0]
-            out["detected"][k] = d.detected[0]
-            out["active"][k] = diag.active[0]
-    return out
-
-
-def _replay_one(rec: dict[str, Any], settings: dict[str, Any]) -> dict[str, np.ndarray]:
-    from qfc.model import load_vehicle
-
-    return replay(SequentialDiagnoser(load_vehicle(), 1, rec["dt"], settings), rec["inputs"], rec["bandwidth"],
-                  rec["dt"])
-
-
-def calibrate(recordings: list[dict[str, Any]], settings: dict[str, Any], margin: float = 0.5,
-              jobs: int = 2) -> dict[str, Any]:
-    """sigma, threshold, release_threshold and correlation from fault-free recorded flights (module docstring).
-
-    Two passes: the spread s_c of e = chi3 - b over the active ticks (b with the given settings), then with it
-    the largest CUSUM sums (threshold = release_threshold = (1 + margin) x max S_i) and the correlation factor
-    c = var(0.5 s means of x_i) / mean(sigma_i^2 / n)."""
-    from concurrent.futures import ProcessPoolExecutor
-
-    st = dict(settings)
-    st["threshold"] = st["release_threshold"] = 1e30
-
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
-        outs = list(pool.map(_replay_one, recordings, [st] * len(recordings)))
-    es = [o["e"][o["active"]] for o in outs]
-    sigma = np.sqrt(np.mean(np.concatenate(es) ** 2, axis=0))
-    st["sigma"] = sigma.tolist()
-    peaks, ratios = [], []
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
-        outs = list(pool.map(_replay_one, recordings, [st] * len(recordings)))
-    for rec, o in zip(recordings, outs, strict=True):
-        a = o["active"]
-        peaks.append(o["S"][a].max(axis=0))
-        x = o["x"][a]
-        m = max(1, int(round(0.5 / rec["dt"])))
-        blocks = x[: (len(x) // m) * m].reshape(-1, m, 4).mean(axis=1)
-        ratios.append(blocks.var(axis=0) / (o["var"][a].mean(axis=0) / m))
-    peak = np.max(np.array(peaks), axis=0)
-    h = float((1.0 + margin) * peak.max())
-    return {"sigma": [float(s) for s in sigma], "threshold": h, "release_threshold": h,
-            "correlation": float(np.max(np.mean(np.array(ratios), axis=0))),
-            "peaks": [float(x) for x in peak], "per_flight_peaks": [[float(x) for x in pk] for pk in peaks]}
-
-
-__all__ = ["SequentialDiagnoser", "read_settings", "calibrate", "replay", "KEYS"]
+__all__ = ["SequentialDiagnoser", "read_settings", "KEYS"]

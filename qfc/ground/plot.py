@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from qfc.figures import pyplot, save_figure
 from qfc.ground.record import read_recording
 from qfc.metrics import format_table, index_table
+from qfc.studies.figures import pyplot, save_figure
 
 ROTOR_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
 

@@ -18,7 +18,7 @@ Each chunk is scored on the fly (``on_tick``, ``keep_truth=False``: no truth is 
 - tracking errors against the flown trajectory as qfc.metrics.tracking_errors computes them from the truth log
   (x, y, z, psi wrapped), their RMS over t >= ``rms_from`` (metrics.index_table's ``rms``) and the peak ||e_xi||;
 - the flight is lost when |roll| or |pitch| passes ``lost_tilt_deg`` (qfc.studies.flights.lost);
-- fault diagnosis by qfc.diagnosers.report.score_flight, the scoring of ``qfc report fd``, on the flight's
+- fault diagnosis by qfc.studies.fd_report.score_flight, the scoring of ``qfc report fd``, on the flight's
   gamma (truth), detection flag (40) and alarms A_i kept only at the ticks where one of them changes (plus the
   first and the last tick): every quantity score_flight derives (windows, edges, the first sample after an onset
   with a flag set, the flag before an onset) sits on such a tick, so the scores are those of the full series
@@ -398,8 +398,8 @@ class ChunkScorer:
             self.progress(PROGRESS_TICKS * n)
 
     def flight(self, i: int, seed: int) -> Any:
-        """Vehicle i's diagnosis as a qfc.diagnosers.campaign.Flight on its change ticks (module docstring)."""
-        from qfc.diagnosers.campaign import Flight
+        """Vehicle i's diagnosis as a qfc.studies.fd_flights.Flight on its change ticks (module docstring)."""
+        from qfc.studies.fd_flights import Flight
 
         ev = list(self.events[i])
         if ev and ev[-1][0] != self.ticks - 1:  # the last tick, with the values it held
@@ -414,7 +414,7 @@ class ChunkScorer:
 
     def row(self, i: int, seed: int, period: float, tilt_deg: float) -> dict[str, Any]:
         """The results of vehicle i (RESULT_COLUMNS)."""
-        from qfc.diagnosers.report import score_flight
+        from qfc.studies.fd_report import score_flight
         from qfc.supervisor.modes import MODES
 
         f, ticks = self.flight(i, seed)

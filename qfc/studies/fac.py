@@ -120,7 +120,7 @@ def format_sweep(results: dict[tuple[str, int, float], list[FlightRecord]], onse
 
 
 def save_table8_figures(results: dict[str, list[FlightRecord]], folder: Path) -> list[Path]:
-    from qfc.figures import pyplot, save_figure
+    from qfc.studies.figures import pyplot, save_figure
 
     plt = pyplot()
     folder.mkdir(parents=True, exist_ok=True)

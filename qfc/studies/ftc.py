@@ -143,7 +143,7 @@ def format_events(outcomes: list[Outcome]) -> str:
 def save_case_figures(o: Outcome, folder: Path) -> list[Path]:
     """Figs 26-31 (and 32-43) style for one flight: positions, disturbance identification, constraints,
     orientation, thrusts."""
-    from qfc.figures import pyplot, save_figure
+    from qfc.studies.figures import pyplot, save_figure
 
     plt = pyplot()
     folder.mkdir(parents=True, exist_ok=True)

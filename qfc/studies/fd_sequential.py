@@ -5,11 +5,11 @@ The fdsharp_* scenarios fly the baseline companion (nothing acts on a diagnosis)
 seeded flight does not depend on which diagnoser it is: ``record`` flies each seed once and keeps the diagnoser
 inputs (pose from the wire, commanded thrusts) and the plant's truth; ``compare`` replays both diagnosers on them
 (the thesis's with the settings and bounds of ``fd_nominal``, its calibrated reference) and scores both with
-qfc.diagnosers.report.score_flight and identification_table, the scoring of ``qfc report fd``.
+qfc.studies.fd_report.score_flight and identification_table, the scoring of ``qfc report fd``.
 
-    python3 -m qfc.diagnosers.sequential_study record fdsharp_sequence --seeds 5 --out runs/fdsharp/sequence
-    python3 -m qfc.diagnosers.sequential_study calibrate runs/fdsharp/cal47 runs/fdsharp/cal73 runs/fdsharp/calto
-    python3 -m qfc.diagnosers.sequential_study compare runs/fdsharp/sequence [--set threshold=80]
+    python3 -m qfc.studies.fd_sequential record fdsharp_sequence --seeds 5 --out runs/fdsharp/sequence
+    python3 -m qfc.studies.fd_sequential calibrate runs/fdsharp/cal47 runs/fdsharp/cal73 runs/fdsharp/calto
+    python3 -m qfc.studies.fd_sequential compare runs/fdsharp/sequence [--set threshold=80]
 """
 
 from __future__ import annotations
@@ -25,13 +25,88 @@ from typing import Any
 import numpy as np
 
 from qfc.config import Section
-from qfc.diagnosers.campaign import Flight, replay_flight, scenario_companion
-from qfc.diagnosers.report import identification_table, score_flight, windows
-from qfc.diagnosers.sequential import SequentialDiagnoser, calibrate, read_settings, replay
+from qfc.diagnosers.sequential import SequentialDiagnoser, read_settings
+from qfc.messages import Measurement
+from qfc.metrics import windows
+from qfc.studies.fd_flights import Flight, replay_flight, scenario_companion
+from qfc.studies.fd_report import identification_table, score_flight
 
 TRUTH_KEYS = ("phi", "theta", "T_cmd1", "T_cmd2", "T_cmd3", "T_cmd4", "z", "on_ground")
 THESIS_SCENARIO = "fd_nominal"  # the thesis diagnoser's settings and bounds (helix47_gusts) come from here
 LOST_TILT_DEG = 60.0  # as qfc campaign's lost_tilt_deg
+
+
+
+# --- calibration -------------------------------------------------------------------------------------------
+
+
+def replay(diag: SequentialDiagnoser, inputs: np.ndarray, bandwidth: float, dt: float,
+           record: bool = True) -> dict[str, np.ndarray]:
+    """Run ``diag`` (one vehicle) over recorded diagnoser inputs (rows t, position (3), eta1 (3), commanded
+    thrust (4); the companion's rotor model gives the expected thrust), as tools/fd_tune.py records them."""
+    from qfc.actuators import RotorModel
+
+    model = RotorModel(1, bandwidth)
+    n = len(inputs)
+    out = {k: np.zeros((n, 4)) for k in ("e", "S", "x", "var", "loe", "interval", "gamma")}
+    out["alarms"] = np.zeros((n, 4), dtype=bool)
+    out["detected"] = np.zeros(n, dtype=bool)
+    out["active"] = np.zeros(n, dtype=bool)
+    for k, row in enumerate(inputs):
+        meas = Measurement(row[0], row[None, 1:4], row[None, 4:7])
+        d = diag.step(meas, None, model.thrust.copy(), dt)
+        model.step(row[None, 7:11], dt)
+        if record:
+            out["e"][k] = d.filtered[0]
+            out["S"][k] = diag.statistic[0]
+            out["x"][k] = diag.x_last[0]
+            out["var"][k] = diag.var_last[0]
+            out["loe"][k] = d.loe_estimate[0]
+            out["interval"][k] = d.loe_interval[0]
+            out["gamma"][k] = diag.gamma[0]
+            out["alarms"][k] = d.alarms[0]
+            out["detected"][k] = d.detected[0]
+            out["active"][k] = diag.active[0]
+    return out
+
+
+def _replay_one(rec: dict[str, Any], settings: dict[str, Any]) -> dict[str, np.ndarray]:
+    from qfc.model import load_vehicle
+
+    return replay(SequentialDiagnoser(load_vehicle(), 1, rec["dt"], settings), rec["inputs"], rec["bandwidth"],
+                  rec["dt"])
+
+
+def calibrate(recordings: list[dict[str, Any]], settings: dict[str, Any], margin: float = 0.5,
+              jobs: int = 2) -> dict[str, Any]:
+    """sigma, threshold, release_threshold and correlation from fault-free recorded flights (module docstring).
+
+    Two passes: the spread s_c of e = chi3 - b over the active ticks (b with the given settings), then with it
+    the largest CUSUM sums (threshold = release_threshold = (1 + margin) x max S_i) and the correlation factor
+    c = var(0.5 s means of x_i) / mean(sigma_i^2 / n)."""
+    st = dict(settings)
+    st["threshold"] = st["release_threshold"] = 1e30
+
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        outs = list(pool.map(_replay_one, recordings, [st] * len(recordings)))
+    es = [o["e"][o["active"]] for o in outs]
+    sigma = np.sqrt(np.mean(np.concatenate(es) ** 2, axis=0))
+    st["sigma"] = sigma.tolist()
+    peaks, ratios = [], []
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        outs = list(pool.map(_replay_one, recordings, [st] * len(recordings)))
+    for rec, o in zip(recordings, outs, strict=True):
+        a = o["active"]
+        peaks.append(o["S"][a].max(axis=0))
+        x = o["x"][a]
+        m = max(1, int(round(0.5 / rec["dt"])))
+        blocks = x[: (len(x) // m) * m].reshape(-1, m, 4).mean(axis=1)
+        ratios.append(blocks.var(axis=0) / (o["var"][a].mean(axis=0) / m))
+    peak = np.max(np.array(peaks), axis=0)
+    h = float((1.0 + margin) * peak.max())
+    return {"sigma": [float(s) for s in sigma], "threshold": h, "release_threshold": h,
+            "correlation": float(np.max(np.mean(np.array(ratios), axis=0))),
+            "peaks": [float(x) for x in peak], "per_flight_peaks": [[float(x) for x in pk] for pk in peaks]}
 
 
 def record_one(scenario: str, seed: int, out: Path) -> str:
@@ -253,7 +328,7 @@ def parse_sets(items: list[str]) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python3 -m qfc.diagnosers.sequential_study", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python3 -m qfc.studies.fd_sequential", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("record")

@@ -16,33 +16,12 @@ from pathlib import Path
 import numpy as np
 
 from qfc.diagnosers.bounds import Calibration, load_calibration
-from qfc.diagnosers.campaign import Flight, diagnoser_settings, flight_plan, fly_seeds, trim_text, vehicles_text
 from qfc.diagnosers.isolation import identification_matrix
 from qfc.diagnosers.reduced_ftsmo import CHANNELS
-from qfc.metrics import rms_index
+from qfc.metrics import falling, first_after, rising, rms_index, windows
 from qfc.model import load_vehicle, mixer_matrix
 from qfc.scenario import load_scenario
-
-
-def windows(t: np.ndarray, active: np.ndarray) -> list[tuple[float, float | None]]:
-    """[start, end) intervals where ``active`` holds; end None if it still holds at the last sample."""
-    edges = np.diff(np.concatenate([[0], active.astype(np.int8), [0]]))
-    starts = np.flatnonzero(edges == 1)
-    ends = np.flatnonzero(edges == -1)
-    return [(float(t[s]), float(t[e]) if e < len(t) else None) for s, e in zip(starts, ends, strict=True)]
-
-
-def first_after(t: np.ndarray, flag: np.ndarray, t0: float, value: bool = True) -> float | None:
-    idx = np.flatnonzero((t >= t0) & (flag == value))
-    return float(t[idx[0]]) if idx.size else None
-
-
-def rising(t: np.ndarray, flag: np.ndarray) -> np.ndarray:
-    return t[1:][(~flag[:-1]) & flag[1:]]
-
-
-def falling(t: np.ndarray, flag: np.ndarray) -> np.ndarray:
-    return t[1:][flag[:-1] & (~flag[1:])]
+from qfc.studies.fd_flights import Flight, diagnoser_settings, flight_plan, fly_seeds, trim_text, vehicles_text
 
 
 def score_flight(f: Flight) -> dict:
@@ -230,7 +209,7 @@ def report_flights(name: str, flights: list[Flight], settings: dict, cal: Calibr
 
     if out:
         folder = out if isinstance(out, Path) else Path("runs") / f"fd-{name}-{time.strftime('%Y%m%d-%H%M%S')}"
-        from qfc.diagnosers.figures import save_figures
+        from qfc.studies.fd_figures import save_figures
 
         paths = save_figures(flights, cal, folder, name)
         print(f"\nfigures: {', '.join(str(p) for p in paths)}")

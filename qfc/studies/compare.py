@@ -37,8 +37,8 @@ from typing import Any
 import numpy as np
 
 from qfc.config import CONFIG_DIR, ConfigError, Section, load_toml, merge, resolve
-from qfc.figures import pyplot, save_figure
 from qfc.metrics import AXES, rms_index, tracking_errors
+from qfc.studies.figures import pyplot, save_figure
 
 DEFAULT_SPEC = "helix47"
 AIRBORNE_HEIGHT = 0.1  # m above the floor that every sample after t_o must keep for a flight to count as airborne

@@ -12,17 +12,15 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from qfc.diagnosers.bounds import Calibration  # noqa: E402
-from qfc.diagnosers.campaign import Flight  # noqa: E402
 from qfc.diagnosers.reduced_ftsmo import CHANNELS  # noqa: E402
-from qfc.figures import save_figure  # noqa: E402
-from qfc.metrics import rms_index  # noqa: E402
+from qfc.metrics import rms_index, windows  # noqa: E402
+from qfc.studies.fd_flights import Flight  # noqa: E402
+from qfc.studies.figures import save_figure  # noqa: E402
 
 STRIDE = 10  # plot every 10th sample (20 ms)
 
 
 def _shade(ax, f: Flight) -> None:
-    from qfc.diagnosers.report import windows
-
     for i in range(4):
         for a, b in windows(f.t, f.gamma[:, i] > 0):
             ax.axvspan(a, b if b is not None else f.t[-1], color="0.85", alpha=0.5, lw=0)

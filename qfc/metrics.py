@@ -24,12 +24,18 @@ def tracking_errors(truth: dict[str, np.ndarray], trajectory: Trajectory) -> dic
 
 
 def rms_index(t: np.ndarray, error: np.ndarray, window: float = 2.0) -> np.ndarray:
-    """(21) on a uniformly sampled signal: moving RMS over the trailing ``window`` seconds."""
+    """(21): at each sample t_k, the RMS of the samples in the trailing ``window`` seconds (t_k - window, t_k].
+
+    The window is one of time, not of samples: on a lossy link (dropped or late poses) a fixed sample count
+    would span more than ``window`` seconds. Uniform sampling at dt gives the last round(window / dt) samples
+    (half a sample of tolerance on the window's edge, so that float round-off in t does not move it)."""
+    t = np.asarray(t, dtype=float)
+    if len(t) == 0:
+        return np.zeros(0)
     dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
-    n = max(1, int(round(window / dt)))
-    sq = np.concatenate([[0.0], np.cumsum(error**2)])
-    idx = np.arange(1, len(error) + 1)
-    lo = np.maximum(idx - n, 0)
+    sq = np.concatenate([[0.0], np.cumsum(np.asarray(error, dtype=float) ** 2)])
+    idx = np.arange(1, len(t) + 1)
+    lo = np.minimum(np.searchsorted(t, t - window + 0.5 * dt, side="left"), idx - 1)
     return np.sqrt((sq[idx] - sq[lo]) / (idx - lo))
 
 

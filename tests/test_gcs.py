@@ -213,3 +213,45 @@ def test_with_a_companion_the_view_is_serviced_by_the_loop_and_a_flood_costs_it_
         view.close()
         companion.endpoint.close()
     assert companion.services == []
+
+
+def test_forged_senders_and_a_command_flood_are_bounded():
+    """A sender of forged addresses must not make the view stream to each of them, and a command flood must not
+    be answered datagram for datagram: at most MAX_CLIENTS clients, COMMANDS_PER_SECOND answers per sender."""
+    from qfc.ground.gcs import COMMANDS_PER_SECOND, MAX_CLIENTS
+    from qfc.loop import Companion
+    from qfc.wire.mavlink import mavlink2
+
+    _, stack = simulate("hover", duration=0.05)
+    companion = Companion(stack, ("127.0.0.1", free_port()), verbose=False)
+    view = GcsView(stack, 0, companion=companion)
+    senders = [mavutil.mavlink_connection(f"udpout:127.0.0.1:{view.address[1]}", source_system=200 + k,
+                                          source_component=190) for k in range(MAX_CLIENTS + 4)]
+    try:
+        for conn in senders:
+            conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        time.sleep(0.1)
+        for _ in range(4):
+            view.service()
+        assert len(view.clients) == MAX_CLIENTS
+        assert view.refused["clients"] == 4
+
+        flooder = senders[0]
+        start = time.monotonic()
+        for _ in range(60):
+            flooder.mav.command_long_send(1, 0, 31000, 0, 0, 0, 0, 0, 0, 0, 0)  # an unsupported command
+        time.sleep(0.1)
+        for _ in range(10):
+            view.service()
+        elapsed = time.monotonic() - start
+        acks = []
+        while (m := flooder.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.2)) is not None:
+            acks.append(m)
+        assert acks and all(m.result == mavlink2.MAV_RESULT_UNSUPPORTED for m in acks)
+        assert len(acks) <= COMMANDS_PER_SECOND + elapsed * COMMANDS_PER_SECOND + 1
+        assert view.refused["commands"] == 60 - len(acks)
+    finally:
+        for conn in senders:
+            conn.close()
+        view.close()
+        companion.endpoint.close()

@@ -21,6 +21,12 @@ It takes COMMAND_LONG (or COMMAND_INT) MAV_CMD_NAV_LAND from any of them (QGroun
 ACCEPTED, or DENIED with a STATUSTEXT saying why (no supervisor, already landing or landed); other commands
 are UNSUPPORTED.
 
+A ground station is an address that sent a datagram, so a sender of forged source addresses could make the view
+stream to thousands of them, and a command flood would be answered datagram for datagram (a reflector): the view
+streams to at most ``MAX_CLIENTS`` addresses (a newcomer past them is ignored until one goes quiet for
+``CLIENT_TIMEOUT_S``) and answers at most ``COMMANDS_PER_SECOND`` commands a second per sender (a token bucket;
+the rest are ignored). Both are counted (``refused``).
+
 With a signing key (the companion's, qfc.wire.signing) everything it sends is signed and it takes only signed
 frames: an unsigned ground station gets nothing back and cannot land the vehicle (the fixed ``targets`` still
 get the signed stream).
@@ -48,6 +54,9 @@ from qfc.wire.mavlink import mavlink2
 GCS_VIEW_COMPID = mavlink2.MAV_COMP_ID_AUTOPILOT1
 STATUSTEXT_LEN = 50
 DATAGRAMS_PER_SERVICE = 16  # read per GcsView.service call; a ground station sends a few per second
+MAX_CLIENTS = 8  # addresses the view streams to (besides its fixed targets); a newcomer past them is ignored
+COMMANDS_PER_SECOND = 5.0  # COMMAND_LONG/INT answered per sender per second (burst of as many); the rest ignored
+CLIENT_TIMEOUT_S = 10.0  # a client not heard for this long is no longer streamed to
 
 # PX4's custom_mode (px4_custom_mode.h: main mode in bits 16-23, sub mode in bits 24-31) and the base_mode flags
 # PX4 sends with it, for each qfc mode: what MAVProxy (pymavlink's mode_string_v10) and QGroundControl show.
@@ -90,6 +99,8 @@ class GcsView:
         self.address = self.endpoint.address
         self.targets = list(targets or [])
         self.clients: dict[tuple[str, int], float] = {}  # address -> wall time last heard
+        self._command_budget: dict[tuple[str, int], tuple[float, float]] = {}  # address -> (tokens, when)
+        self.refused = {"clients": 0, "commands": 0}  # newcomers past MAX_CLIENTS, commands past the budget
         self.sent = {"HEARTBEAT": 0, "SYS_STATUS": 0, "ATTITUDE": 0, "LOCAL_POSITION_NED": 0, "STATUSTEXT": 0}
         self._last = -1
         self._mode = ("disarmed", "waiting for the first pose")
@@ -173,16 +184,24 @@ class GcsView:
 
     def _timers(self) -> None:
         for msg, addr in self.endpoint.poll(0.0, limit=DATAGRAMS_PER_SERVICE):
-            self.clients[addr] = time.monotonic()
+            now = time.monotonic()
+            if addr not in self.clients and addr not in self.targets and len(self.clients) >= MAX_CLIENTS:
+                self.refused["clients"] += 1
+                continue
+            self.clients[addr] = now
             if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
-                self._command(msg, addr)
+                if self._take_command_token(addr, now):
+                    self._command(msg, addr)
+                else:
+                    self.refused["commands"] += 1
         now = time.monotonic()
         if now < self._next_second:
             return
         self._next_second = now + 1.0
         for addr, heard in list(self.clients.items()):
-            if now - heard > 10.0 and addr not in self.targets:
+            if now - heard > CLIENT_TIMEOUT_S and addr not in self.targets:
                 del self.clients[addr]  # a GCS that went quiet
+                self._command_budget.pop(addr, None)
         mode, _ = self._mode
         armed = self.companion.armed if self.companion is not None else True
         self._emit(heartbeat_message(mode, armed, any(self._alarms)))
@@ -199,6 +218,14 @@ class GcsView:
             missed = min(65535, c.stats.missed)
         self._emit(mavlink2.MAVLink_sys_status_message(0, 0, 0, load, 65535, -1, -1, drop_rate, errors, missed,
                                                        min(65535, queue.dropped if queue else 0), 0, 0))
+
+    def _take_command_token(self, addr: tuple[str, int], now: float) -> bool:
+        """Token bucket per sender: COMMANDS_PER_SECOND tokens a second, at most that many saved up."""
+        tokens, when = self._command_budget.get(addr, (COMMANDS_PER_SECOND, now))
+        tokens = min(COMMANDS_PER_SECOND, tokens + (now - when) * COMMANDS_PER_SECOND)
+        ok = tokens >= 1.0
+        self._command_budget[addr] = (tokens - 1.0 if ok else tokens, now)
+        return ok
 
     def _command(self, msg, addr) -> None:
         """MAV_CMD_NAV_LAND: ask the supervisor to land; anything else is unsupported. Answered with COMMAND_ACK
@@ -231,4 +258,6 @@ class GcsView:
     def summary(self) -> str:
         return (f"GCS view {self.address[0]}:{self.address[1]} clients={len(self._destinations())} "
                 + " ".join(f"{k}={v}" for k, v in self.sent.items()) + f" dropped={self.queue.dropped}"
+                + (f" refused clients={self.refused['clients']} commands={self.refused['commands']}"
+                   if any(self.refused.values()) else "")
                 + f"; wire: {self.endpoint.counters.summary()}")

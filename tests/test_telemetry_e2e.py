@@ -10,6 +10,7 @@ import threading
 import time
 from collections import defaultdict
 
+import numpy as np
 import pytest
 
 from qfc.ground.link import GroundLink
@@ -78,10 +79,13 @@ def test_every_key_at_its_rate_and_liveliness(children, plant, subscriber):
         assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), f"{name}: sequence gaps"
         assert all(d["vehicle"] == "qtest" for _, d in rows)
         sim_rate = (len(rows) - 1) / (sims[-1] - sims[0])
-        wall_rate = (len(rows) - 1) / (walls[-1] - walls[0])
+        # Real time: arrival (wall) time against the sample's sim time has slope 1. A least-squares slope, not the
+        # first and last arrivals: those two alone read a publisher starved for a moment at either end (it runs
+        # in the normal scheduling class) as a rate off by 15 %, while the samples were published on time.
+        wall_per_sim = float(np.polyfit(sims, walls, 1)[0])
         # mode is published at the health rate and once more on each change
         assert abs(sim_rate - rate) <= 0.1 * rate, f"{name}: {sim_rate:.1f} Hz of sim time, want {rate:g}"
-        assert abs(wall_rate - rate) <= 0.1 * rate, f"{name}: {wall_rate:.1f} Hz of wall time, want {rate:g}"
+        assert abs(wall_per_sim - 1.0) <= 0.1, f"{name}: {wall_per_sim:.3f} s of wall time per s of sim time"
     # the fields the README documents are there
     state = got["state"][-1][1]
     assert len(state["position"]) == 3 and len(state["attitude"]) == 3

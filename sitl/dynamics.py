@@ -231,68 +231,66 @@ def _rates(work, src, dst, held, settings):  # pragma: no cover - compiled
         (u_z/m, J tau) = sum_i (1 - gamma_i) g_i T_i (M^T_i scaled),  x' = omega_r (x_sp - x)              (2), (3)
 
     (x' = 0 for ideal rotors). On the floor (z <= floor) with a downward net vertical acceleration, the floor
-    holds the body: its 12 rates are 0."""
-    s = work[src]
-    ds = work[dst]
-    t0, t1, t2, t3 = _thrusts(s[12], s[13], s[14], s[15], s[2], settings)
+    holds the body: its 12 rates are 0. The rows are indexed in place (work[src, c]), not taken as views (a view
+    costs a reference count taken and dropped: 20 % of the kernel's time at N = 1,000)."""
+    t0, t1, t2, t3 = _thrusts(work[src, 12], work[src, 13], work[src, 14], work[src, 15], work[src, 2], settings)
     m = _MX
     # (T_1 m_1 + T_3 m_3) + (T_2 m_2 + T_4 m_4): the order numpy's einsum summed the rotors in (two-lane SIMD)
     w0 = (t0 * held[m] + t2 * held[m + 8]) + (t1 * held[m + 4] + t3 * held[m + 12])
     w1 = (t0 * held[m + 1] + t2 * held[m + 9]) + (t1 * held[m + 5] + t3 * held[m + 13])
     w2 = (t0 * held[m + 2] + t2 * held[m + 10]) + (t1 * held[m + 6] + t3 * held[m + 14])
     w3 = (t0 * held[m + 3] + t2 * held[m + 11]) + (t1 * held[m + 7] + t3 * held[m + 15])
-    cphi, sphi = np.cos(s[6]), np.sin(s[6])
-    cth, sth = np.cos(s[7]), np.sin(s[7])
-    cpsi, spsi = np.cos(s[8]), np.sin(s[8])
+    cphi, sphi = np.cos(work[src, 6]), np.sin(work[src, 6])
+    cth, sth = np.cos(work[src, 7]), np.sin(work[src, 7])
+    cpsi, spsi = np.cos(work[src, 8]), np.sin(work[src, 8])
     cphi_sth = cphi * sth
     gx = cphi_sth * cpsi + sphi * spsi  # g_xi(eta1): the third column of R
     gy = cphi_sth * spsi - sphi * cpsi
     gz = cphi * cth
-    p, q, r = s[9], s[10], s[11]
+    p, q, r = work[src, 9], work[src, 10], work[src, 11]
     for c in range(3):
-        ds[c] = s[3 + c]
-        ds[6 + c] = s[9 + c]
-    ds[3] = gx * w0 + held[_ACC] - held[_HLXI] * s[3]
-    ds[4] = gy * w0 + held[_ACC + 1] - held[_HLXI + 1] * s[4]
-    ds[5] = gz * w0 + held[_ACC + 2] - held[_HLXI + 2] * s[5]
-    ds[9] = w1 + held[_HXI] * (q * r) - held[_HLETA] * p + held[_ANG]  # w_eta(eta2) = (q r, p r, p q)
-    ds[10] = w2 + held[_HXI + 1] * (p * r) - held[_HLETA + 1] * q + held[_ANG + 1]
-    ds[11] = w3 + held[_HXI + 2] * (p * q) - held[_HLETA + 2] * r + held[_ANG + 2]
+        work[dst, c] = work[src, 3 + c]
+        work[dst, 6 + c] = work[src, 9 + c]
+    work[dst, 3] = gx * w0 + held[_ACC] - held[_HLXI] * work[src, 3]
+    work[dst, 4] = gy * w0 + held[_ACC + 1] - held[_HLXI + 1] * work[src, 4]
+    work[dst, 5] = gz * w0 + held[_ACC + 2] - held[_HLXI + 2] * work[src, 5]
+    work[dst, 9] = w1 + held[_HXI] * (q * r) - held[_HLETA] * p + held[_ANG]  # w_eta(eta2) = (q r, p r, p q)
+    work[dst, 10] = w2 + held[_HXI + 1] * (p * r) - held[_HLETA + 1] * q + held[_ANG + 1]
+    work[dst, 11] = w3 + held[_HXI + 2] * (p * q) - held[_HLETA + 2] * r + held[_ANG + 2]
     ideal = settings[_MODEL] == ROTOR_IDEAL
     bandwidth = settings[_BANDWIDTH]
     for i in range(4):
-        ds[12 + i] = 0.0 if ideal else bandwidth * (held[_SP + i] - s[12 + i])
-    if settings[_GROUND] != 0.0 and s[2] <= settings[_FLOOR] and ds[5] <= 0.0:
+        work[dst, 12 + i] = 0.0 if ideal else bandwidth * (held[_SP + i] - work[src, 12 + i])
+    if settings[_GROUND] != 0.0 and work[src, 2] <= settings[_FLOOR] and work[dst, 5] <= 0.0:
         for c in range(12):
-            ds[c] = 0.0
+            work[dst, c] = 0.0
 
 
 @kernel
 def _rk4(work, h, held, settings):  # pragma: no cover - compiled
     """One RK4 sub-step of length h of one vehicle's state y = work[0], in place:
     y <- y + h/6 (k1 + 2 k2 + 2 k3 + k4), k1 = f(y), k2 = f(y + h/2 k1), k3 = f(y + h/2 k2), k4 = f(y + h k3)
-    (k_j in work[1 + j], the stage's state in work[5]); then a touchdown (z below the floor) sets it level on the
+    (k_j in work[j], the stage's state in work[5]); then a touchdown (z below the floor) sets it level on the
     floor at rest."""
-    y, k1, k2, k3, k4, stage = work[0], work[1], work[2], work[3], work[4], work[5]
     half = 0.5 * h
     _rates(work, 0, 1, held, settings)
     for c in range(16):
-        stage[c] = y[c] + half * k1[c]
+        work[5, c] = work[0, c] + half * work[1, c]
     _rates(work, 5, 2, held, settings)
     for c in range(16):
-        stage[c] = y[c] + half * k2[c]
+        work[5, c] = work[0, c] + half * work[2, c]
     _rates(work, 5, 3, held, settings)
     for c in range(16):
-        stage[c] = y[c] + h * k3[c]
+        work[5, c] = work[0, c] + h * work[3, c]
     _rates(work, 5, 4, held, settings)
     sixth = h / 6.0
     for c in range(16):
-        y[c] = y[c] + sixth * (k1[c] + 2.0 * k2[c] + 2.0 * k3[c] + k4[c])
-    if settings[_GROUND] != 0.0 and y[2] < settings[_FLOOR]:
-        y[2] = settings[_FLOOR]
+        work[0, c] = work[0, c] + sixth * (work[1, c] + 2.0 * work[2, c] + 2.0 * work[3, c] + work[4, c])
+    if settings[_GROUND] != 0.0 and work[0, 2] < settings[_FLOOR]:
+        work[0, 2] = settings[_FLOOR]
         for c in range(3, 12):
             if c != 8:  # the yaw stays
-                y[c] = 0.0
+                work[0, c] = 0.0
 
 
 @kernel

@@ -32,14 +32,15 @@ class RandomStreams:
         self._next = block  # index of the next unused draw in the buffer
 
     @staticmethod
-    def _fill(g: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
+    def _fill(g: np.random.Generator, out: np.ndarray) -> None:
+        """Fill ``out`` (block, width) with g's next numbers (the numbers of one call of that shape)."""
         raise NotImplementedError
 
     def draw(self) -> np.ndarray:
         """The next ``width`` numbers of every vehicle, (N, width)."""
         if self._next == self.block:
             for i, g in enumerate(self.generators):
-                self._buffer[i] = self._fill(g, (self.block, self.width))
+                self._fill(g, self._buffer[i])  # in place: no array per vehicle and refill
             self._next = 0
         out = self._buffer[:, self._next].copy()  # the buffer is refilled in place
         self._next += 1
@@ -50,13 +51,13 @@ class NormalStreams(RandomStreams):
     """Standard normals."""
 
     @staticmethod
-    def _fill(g: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
-        return g.standard_normal(shape)
+    def _fill(g: np.random.Generator, out: np.ndarray) -> None:
+        g.standard_normal(out=out)
 
 
 class UniformStreams(RandomStreams):
     """Uniforms on [0, 1)."""
 
     @staticmethod
-    def _fill(g: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
-        return g.random(shape)
+    def _fill(g: np.random.Generator, out: np.ndarray) -> None:
+        g.random(out=out)

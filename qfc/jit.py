@@ -11,10 +11,18 @@ one implementation serves both (issue 13: no second scalar copy of the math).
 (``nogil=True``: the telemetry publisher's thread is not held up by the loop, nor the loop by it), and keeps
 IEEE semantics (no ``fastmath``: the sliding-mode laws' sign() terms must see the same numbers on every run).
 ``NUMBA_DISABLE_JIT=1`` in the environment runs the same kernels as plain Python (to debug them).
+
+BLAS on one thread (:func:`limit_blas_threads`, on import): the loop's linear algebra is tiny ((N, 4) x (4, 4)
+products, the fast estimator's 3 x 3 Riccati equations at start-up), and OpenBLAS's thread pool cost more than it
+computed: on the shared 2-core machine a (1000, 4) @ (4, 4) product took 37 us of wall time (12 us of CPU) with
+the pool and 16 us (4 us) without, and building the default companion 2.4 s instead of 0.2 s. OpenBLAS splits a
+product over its output's rows and columns, never inside one dot product, so the numbers are the same
+(docs/tuning/performance.md). An ``OPENBLAS_NUM_THREADS`` set by the user is kept.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from typing import Any, TypeVar
 
@@ -22,6 +30,25 @@ import numba
 import numpy as np
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+BLAS_THREADS_ENV = "OPENBLAS_NUM_THREADS"
+
+
+def limit_blas_threads(threads: int = 1) -> list[str]:
+    """Run BLAS on ``threads`` threads (module docstring), unless the user set ``OPENBLAS_NUM_THREADS``: the
+    variable for the libraries loaded later and for child processes, and threadpoolctl's limit for the BLAS
+    libraries already loaded (numpy's, scipy's). Returns the paths of the libraries limited; nothing where
+    threadpoolctl finds none (quietly: a speed setting, not a requirement)."""
+    if os.environ.get(BLAS_THREADS_ENV):
+        return []
+    os.environ[BLAS_THREADS_ENV] = str(threads)
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    threadpool_limits(limits=int(threads), user_api="blas")  # not used as a context: the limit stays
+    return [str(info["filepath"]) for info in threadpool_info() if info.get("user_api") == "blas"]
+
+
+limit_blas_threads()
 
 
 def contiguous(x: Any, shape: tuple[int, ...]) -> np.ndarray:

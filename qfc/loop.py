@@ -151,8 +151,9 @@ class FlightStack:
         self._MT = mixer_matrix(params).T
         self.applied = Wrench(np.full(n_vehicles, 0.0), np.zeros((n_vehicles, 3)))
         self.last_t: float | None = None
-        self.nonfinite_outputs = 0
-        self.saturated_ticks = 0
+        # Per vehicle: ticks whose outputs were not finite (replaced by hover thrust), ticks the allocation saturated.
+        self.nonfinite_by_vehicle = np.zeros(n_vehicles, dtype=np.int64)
+        self.saturated_by_vehicle = np.zeros(n_vehicles, dtype=np.int64)
         # What the supervisor last acted on (diagnosis, fast estimate); after a pose loss it keeps acting on the
         # picture of before the loss until sim time fault_picture_until (freeze_fault_picture).
         self._fault_picture: tuple[Diagnosis | None, FaultEstimate | None] | None = None
@@ -165,6 +166,16 @@ class FlightStack:
         self.reacquisitions = 0  # gaps after which the estimators started again from the poses
         self.stages = StageTimes()  # per-stage durations of the ticks the caller opens (qfc.timing)
         self.loop_settings = LoopSettings.from_config(root.sub("loop"))  # what the real-time loop asks of the OS
+
+    @property
+    def nonfinite_outputs(self) -> int:
+        """Vehicle-ticks whose outputs were not finite (every vehicle's)."""
+        return int(self.nonfinite_by_vehicle.sum())
+
+    @property
+    def saturated_ticks(self) -> int:
+        """Vehicle-ticks at which the allocation saturated (every vehicle's)."""
+        return int(self.saturated_by_vehicle.sum())
 
     def _advance(self, t: float) -> float:
         """The step from the last tick to sim time t (clamped to 1e-5 .. GAP_PERIODS periods); t becomes the last
@@ -299,11 +310,11 @@ class FlightStack:
 
     def _guard(self, rotors: RotorThrusts) -> None:
         """Never send NaN: fall back to hover thrust and count it; count saturated ticks."""
-        bad = ~np.all(np.isfinite(rotors.thrust), axis=1)
-        if np.any(bad):
-            self.nonfinite_outputs += int(bad.sum())
+        if not np.isfinite(rotors.thrust).all():  # rare: the rows are looked at only then
+            bad = ~np.all(np.isfinite(rotors.thrust), axis=1)
+            self.nonfinite_by_vehicle += bad
             rotors.thrust[bad] = self.p.hover_thrust
-        self.saturated_ticks += int(rotors.saturated.sum())
+        self.saturated_by_vehicle += rotors.saturated
 
     def _deliver(self, rotors: RotorThrusts, loe: np.ndarray | None) -> None:
         """What the rotors will deliver over the next step, as the observer's model input: with a supervisor,
@@ -432,6 +443,9 @@ class Companion:
     ):
         self.stack = stack
         self.stage_times = stage_times  # where to write the per-stage tick durations at exit (JSON), if anywhere
+        # Ticks are timed by stage only when the times are written: the 16 clock reads and histogram increments
+        # of a tick cost about 15 us of CPU on the 2-core machine, a tenth of the tick (docs/tuning/performance.md).
+        self._timed = stage_times is not None
         self.lockstep = lockstep
         self.duration = duration
         self.idle_timeout = idle_timeout
@@ -494,7 +508,8 @@ class Companion:
         the pose after it or its resend; then it is answered first) or a crafted one (a pose stamped before it;
         then it is dropped)."""
         stages = self.stack.stages
-        stages.start()
+        if self._timed:
+            stages.start()
         pose = wire.decode_pose(msg)
         stages.mark("decode")
         if pose is None:
@@ -517,7 +532,8 @@ class Companion:
                 flown = self._fly_held(held, received)
                 if held.pose.time_usec == pose.time_usec:  # the plant's resend of it: answered now
                     return flown
-                stages.start()  # this pose's own tick
+                if self._timed:
+                    stages.start()  # this pose's own tick
         predicted = self._predicted(pose.time_usec)
         reason = self.gate.check(pose, received, predicted=predicted)
         stages.mark("gate")

@@ -49,11 +49,11 @@ class Trajectory:
     def evaluate(self, t: float) -> Reference:
         p, v, a, yaw, yaw_rate, yaw_acc = self.point(t)
         n = self.n
-        position, velocity, acceleration = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
-        position[:], velocity[:], acceleration[:] = p, v, a  # every vehicle flies the same reference
+        block = np.empty((3, n, 3))  # one allocation for the three (N, 3) arrays (each C-contiguous)
+        block[0], block[1], block[2] = p, v, a  # every vehicle flies the same reference
         angles = np.empty((3, n))
         angles[0], angles[1], angles[2] = yaw, yaw_rate, yaw_acc
-        return Reference(position, velocity, acceleration, angles[0], angles[1], angles[2])
+        return Reference(block[0], block[1], block[2], angles[0], angles[1], angles[2])
 
 
 @register("trajectory", "helix")

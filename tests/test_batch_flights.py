@@ -101,8 +101,11 @@ def test_the_fast_estimators_running_baseline_is_the_windowed_mean(params):
 
 
 def test_qfc_bench_batch_prints_its_table():
-    out = run_qfc(["bench", "batch", "--scenario", "hover", "--sizes", "1", "3", "--duration", "0.1"], timeout=120)
+    out = run_qfc(["bench", "batch", "--scenario", "hover", "--sizes", "1", "3", "--duration", "0.1", "--threads",
+                   "1", "2"], timeout=120)
     assert out.returncode == 0, out.stderr
     rows = [ln.split() for ln in out.stdout.splitlines() if ln.strip() and ln.split()[0] in ("1", "3")]
-    assert [r[0] for r in rows] == ["1", "3"] and all(int(r[1]) == 50 for r in rows)
-    assert all(float(r[5].replace(",", "")) > 0 for r in rows)
+    # N, threads, steps, wall s, ms/step, us/vehicle-step, vehicle-steps/s (wall), per CPU s, x real time
+    assert [(r[0], r[1]) for r in rows] == [("1", "1"), ("3", "1"), ("3", "2")]  # no more threads than vehicles
+    assert all(int(r[2]) == 50 for r in rows)
+    assert all(float(r[6].replace(",", "")) > 0 and float(r[7].replace(",", "")) > 0 for r in rows)

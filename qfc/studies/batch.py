@@ -4,9 +4,17 @@ The plant (sitl.plant.Plant with ``seeds``) and the companion's FlightStack are 
 axis; a batch flight steps both once per period for all N vehicles. The codec is left out: the poses and the
 thrusts are quantized as the MAVLink fields quantize them (qfc.wire.mavlink.quantized_pose, quantized_thrust),
 so vehicle i flies what the single in-process flight of seed i (qfc.sim.simulate, which packs and parses every
-message) flies: bit for bit for N = 1, and for N > 1 to the last bits of the vectorized kernels, which differ
-with the batch size and which the sliding-mode laws' sign() terms amplify over a long flight
-(tests/test_batch_flights.py). As in qfc.sim, the companion never sees the truth: only the quantized poses.
+message) flies: bit for bit for N = 1, and for N > 1 too now that every module's arithmetic is a compiled loop
+over the vehicles (measured over whole 20 s gusty helices, docs/tuning/performance.md; the tests allow the last
+bits, which the sliding-mode laws' sign() terms would amplify over a long flight: tests/test_batch_flights.py).
+As in qfc.sim, the companion never sees the truth: only the quantized poses.
+
+A batch may be flown in ``threads`` parts of consecutive seeds, each part its own plant and stack stepped in its
+own thread (the compiled kernels release the GIL: qfc.jit). Every kernel is a loop over the vehicle axis whose
+numbers for one vehicle do not depend on the others, so the rows are bit for bit those of the one-part flight
+(tests/test_batch_threads.py); only the wall time changes. A part's Python glue (about a quarter of a step)
+holds the GIL, so two threads can give at most about 1.6x on two free cores, and nothing on a loaded machine
+(docs/tuning/performance.md): the default is one.
 
 The truth is kept per tick only when asked (``keep_truth``: (steps, N, columns) floats, 0.26 MB per vehicle
 and second); campaigns score on the fly through ``on_tick``.
@@ -23,6 +31,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any
 
@@ -40,7 +49,9 @@ from sitl.truthlog import COLUMNS
 @dataclass
 class BatchFlight:
     """A batch flight's outcome: the truth per column as (steps, N) if kept, and the stepped objects (``stack``:
-    the N-vehicle stack, or vehicle 0's where each vehicle has its own, all in ``stacks``)."""
+    the N-vehicle stack, or vehicle 0's where each vehicle has its own, all in ``stacks``; flown in threads, the
+    first part's, and every part's flight in ``parts``). ``wall_s`` and ``cpu_s`` (the process's CPU time, every
+    thread's) span the steps only, not the building."""
 
     seeds: list[int]
     steps: int
@@ -49,10 +60,17 @@ class BatchFlight:
     plant: Plant
     truth: dict[str, np.ndarray] | None
     stacks: list[FlightStack] = field(default_factory=list)
+    cpu_s: float = float("nan")
+    parts: list[BatchFlight] = field(default_factory=list)
 
     @property
     def vehicle_steps_per_s(self) -> float:
         return self.steps * len(self.seeds) / self.wall_s if self.wall_s > 0 else float("inf")
+
+    @property
+    def vehicle_steps_per_cpu_s(self) -> float:
+        """Vehicle-steps per CPU second of the process (every thread's CPU time)."""
+        return self.steps * len(self.seeds) / self.cpu_s if self.cpu_s > 0 else float("inf")
 
     def vehicle(self, i: int) -> dict[str, np.ndarray]:
         """Vehicle i's truth log, as qfc.sim.simulate returns it."""
@@ -64,20 +82,52 @@ class BatchFlight:
 def fly_batch(scenario: str, seeds: Sequence[int], duration: float | None = None, companion: str | None = None,
               companion_overrides: dict[str, Any] | None = None, plant_overrides: dict[str, Any] | None = None,
               keep_truth: bool = True,
-              on_tick: Callable[[TickRecord, Plant], None] | None = None) -> BatchFlight:
+              on_tick: Callable[[TickRecord, Plant], None] | None = None, threads: int = 1) -> BatchFlight:
     """Fly ``scenario`` for every seed at once (module docstring); ``on_tick(record, plant)`` after each step's
     companion tick, with the plant at the instant the pose was taken. Over a link with effects each vehicle ticks
     only where its pose was delivered (``plant.pose_delivered()``): a vehicle without one this step repeats the
-    rows of its last tick (before its first: NaN, zero), and a step at which no vehicle ticked has no call."""
+    rows of its last tick (before its first: NaN, zero), and a step at which no vehicle ticked has no call.
+    ``threads`` > 1 flies the batch in that many parts of consecutive seeds at once (module docstring; not with
+    ``on_tick``, whose records are the whole batch's, nor over a link with effects)."""
+    seeds = [int(s) for s in seeds]
+    parts = max(1, min(int(threads), len(seeds)))
+    if parts > 1:
+        if on_tick is not None:
+            raise ValueError("fly_batch: on_tick sees the whole batch's records; fly it with threads=1")
+        bounds = np.linspace(0, len(seeds), parts + 1).round().astype(int)
+        groups = [seeds[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        built = [build(scenario, group, duration, companion, companion_overrides, plant_overrides)
+                 for group in groups]
+        if link_effects(built[0][0].cfg):
+            raise ValueError("fly_batch: a link with effects flies one stack per vehicle; fly it with threads=1")
+
+        def fly_part(i: int) -> BatchFlight:
+            return _fly_steps(*built[i], groups[i], keep_truth, None)
+
+        cpu, start = time.process_time(), time.perf_counter()
+        with ThreadPoolExecutor(parts, thread_name_prefix="fly_batch") as pool:
+            flights = list(pool.map(fly_part, range(parts)))
+        wall, cpu = time.perf_counter() - start, time.process_time() - cpu
+        truth = None if not keep_truth else \
+            {name: np.concatenate([f.truth[name] for f in flights], axis=1) for name in COLUMNS}
+        first = flights[0]
+        return BatchFlight(seeds, first.steps, wall, first.stack, first.plant, truth, [first.stack], cpu, flights)
     plant, stack = build(scenario, seeds, duration, companion, companion_overrides, plant_overrides)
+    if link_effects(plant.cfg):
+        return _fly_lossy(plant, stack, seeds, keep_truth, on_tick)
+    return _fly_steps(plant, stack, seeds, keep_truth, on_tick)
+
+
+def _fly_steps(plant: Plant, stack: FlightStack, seeds: list[int], keep_truth: bool,
+               on_tick: Callable[[TickRecord, Plant], None] | None) -> BatchFlight:
+    """The steps of a batch flight (or of one part of it) over a link without effects: pose, quantized as the
+    codec quantizes it, companion tick, quantized thrusts, plant step."""
     n, cfg = plant.n, plant.cfg
-    if link_effects(cfg):
-        return _fly_lossy(plant, stack, [int(s) for s in seeds], keep_truth, on_tick)
     unwrap = YawUnwrapper(n)
     n_steps = int(round(cfg.duration / cfg.step))
     rows = np.empty((n_steps, n, len(COLUMNS))) if keep_truth else None
     t_max = cfg.vehicle.T_max
-    start = time.perf_counter()
+    cpu, start = time.process_time(), time.perf_counter()
     for k in range(n_steps):
         position, eta1 = plant.measurement()
         position, eta1 = wire.quantized_pose(position, eta1)
@@ -91,9 +141,9 @@ def fly_batch(scenario: str, seeds: Sequence[int], duration: float | None = None
         if rows is not None:
             rows[k] = plant.truth_rows()
         plant.step(command)
-    wall = time.perf_counter() - start
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu
     truth = {name: rows[:, :, i] for i, name in enumerate(COLUMNS)} if rows is not None else None
-    return BatchFlight([int(s) for s in seeds], n_steps, wall, stack, plant, truth, [stack])
+    return BatchFlight(seeds, n_steps, wall, stack, plant, truth, [stack], cpu)
 
 
 def _fly_lossy(plant: Plant, stack: FlightStack, seeds: list[int], keep_truth: bool,
@@ -108,7 +158,7 @@ def _fly_lossy(plant: Plant, stack: FlightStack, seeds: list[int], keep_truth: b
     t_max = cfg.vehicle.T_max
     command = np.zeros((n, 4))  # the lockstep plant holds zero thrust until the companion's first answer
     last: list[TickRecord | None] = [None] * n
-    start = time.perf_counter()
+    cpu, start = time.process_time(), time.perf_counter()
     for k in range(n_steps):
         delivered = plant.pose_delivered()
         position, eta1 = wire.quantized_pose(*plant.measurement())
@@ -125,9 +175,9 @@ def _fly_lossy(plant: Plant, stack: FlightStack, seeds: list[int], keep_truth: b
         if rows is not None:
             rows[k] = plant.truth_rows()
         plant.step(command.copy())
-    wall = time.perf_counter() - start
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu
     truth = {name: rows[:, :, i] for i, name in enumerate(COLUMNS)} if rows is not None else None
-    return BatchFlight(seeds, n_steps, wall, stacks[0], plant, truth, stacks)
+    return BatchFlight(seeds, n_steps, wall, stacks[0], plant, truth, stacks, cpu)
 
 
 def _rows_of(records: list[TickRecord | None], t: float) -> TickRecord:

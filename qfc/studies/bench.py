@@ -12,8 +12,10 @@ goal of 10x real time (5,000 steps/s).
 `qfc bench batch`: vehicle-steps per second of batch flights (qfc.studies.batch) for several batch sizes.
 Each size flies the scenario's whole loop (plant, observer, diagnosers, supervisor, controllers, allocation;
 the codec left out) for ``--duration`` s of sim time with seeds 1..N, after one untimed short flight of the
-same size (imports, the estimators' setup). ``--profile`` adds the functions that take the time at the largest
-size (cProfile, by own time).
+same size (imports, the estimators' setup), once per ``--threads`` count (qfc.studies.batch: the batch in that
+many parts at once, the same numbers). Two rates: per second of wall time (the goal's) and per second of the
+process's CPU time (every thread's; what a loaded machine leaves of the speed). ``--profile`` adds the functions
+that take the time at the largest size (cProfile, by own time; one thread).
 """
 
 from __future__ import annotations
@@ -54,6 +56,8 @@ def add_bench_parser(sub) -> None:
     q.add_argument("--sizes", type=COUNT, nargs="+", default=[1, 10, 100, 1000, 10000],
                    help="batch sizes N (default 1 10 100 1000 10000)")
     q.add_argument("--duration", type=SECONDS, default=1.0, help="sim time per size in s (default 1)")
+    q.add_argument("--threads", type=COUNT, nargs="+", default=None,
+                   help="threads to fly each size in (default: 1 and the machine's cores)")
     q.add_argument("--profile", action="store_true", help="print where the time goes at the largest size")
     q = bsub.add_parser("loop", help="per-stage tick durations and missed deadlines of the real-time loop",
                         description=_paragraph("`qfc bench loop`"))
@@ -82,32 +86,39 @@ def run_bench(args) -> int:
     if args.bench != "batch":
         raise SystemExit(f"qfc bench: unknown benchmark {args.bench!r}")
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    cores = os.cpu_count() or 1
+    thread_counts = args.threads or sorted({1, cores})
     print(f"[bench] batch flights of {args.scenario}, {args.duration:g} s of sim time per size, seeds 1..N; "
-          f"load {load:.2f} on {os.cpu_count()} cores", flush=True)
-    print(f"{'N':>7} {'steps':>6} {'wall s':>8} {'ms/step':>9} {'us/vehicle-step':>16} {'vehicle-steps/s':>16} "
-          f"{'x real time':>11}")
-    rates = {}
+          f"load {load:.2f} on {cores} cores", flush=True)
+    print(f"{'N':>7} {'threads':>7} {'steps':>6} {'wall s':>8} {'ms/step':>9} {'us/vehicle-step':>16} "
+          f"{'vehicle-steps/s':>16} {'per CPU s':>12} {'x real time':>11}")
+    rates: dict[int, float] = {}
     for n in args.sizes:
         seeds = list(range(1, n + 1))
-        fly_batch(args.scenario, seeds, duration=min(args.duration, 0.02), keep_truth=False)  # warm-up
-        profile = cProfile.Profile() if args.profile and n == max(args.sizes) else None
-        if profile is not None:
-            profile.enable()
-        flight = fly_batch(args.scenario, seeds, duration=args.duration, keep_truth=False)
-        if profile is not None:
-            profile.disable()
-        rate = rates[n] = flight.vehicle_steps_per_s
-        step_s = flight.wall_s / flight.steps
-        print(f"{n:>7} {flight.steps:>6} {flight.wall_s:>8.2f} {step_s * 1e3:>9.3f} {1e6 / rate:>16.2f} "
-              f"{rate:>16,.0f} {flight.plant.cfg.step / step_s:>11.2f}", flush=True)
-        if profile is not None:
-            out = io.StringIO()
-            pstats.Stats(profile, stream=out).sort_stats("tottime").print_stats(25)
-            print(out.getvalue())
+        for threads in [t for t in thread_counts if t == 1 or t <= n]:
+            fly_batch(args.scenario, seeds, duration=min(args.duration, 0.02), keep_truth=False,
+                      threads=threads)  # warm-up
+            profile = cProfile.Profile() if args.profile and n == max(args.sizes) and threads == 1 else None
+            if profile is not None:
+                profile.enable()
+            flight = fly_batch(args.scenario, seeds, duration=args.duration, keep_truth=False, threads=threads)
+            if profile is not None:
+                profile.disable()
+            rate = flight.vehicle_steps_per_s
+            rates[n] = max(rates.get(n, 0.0), rate)
+            step_s = flight.wall_s / flight.steps
+            used = max(1, len(flight.parts))  # no more threads than vehicles
+            print(f"{n:>7} {used:>7} {flight.steps:>6} {flight.wall_s:>8.2f} {step_s * 1e3:>9.3f} "
+                  f"{1e6 / rate:>16.2f} {rate:>16,.0f} {flight.vehicle_steps_per_cpu_s:>12,.0f} "
+                  f"{flight.plant.cfg.step / step_s:>11.2f}", flush=True)
+            if profile is not None:
+                out = io.StringIO()
+                pstats.Stats(profile, stream=out).sort_stats("tottime").print_stats(25)
+                print(out.getvalue())
     if GOAL_N in rates:
         verdict = "met" if rates[GOAL_N] >= GOAL_RATE else f"not met ({GOAL_RATE / rates[GOAL_N]:.1f}x short)"
-        print(f"[bench] goal >= {GOAL_RATE:,} vehicle-steps/s at N = {GOAL_N:,}: {verdict}")
-    print(f"[bench] done at {time.strftime('%H:%M:%S')}")
+        print(f"[bench] goal >= {GOAL_RATE:,} vehicle-steps/s (wall) at N = {GOAL_N:,}: {verdict}")
+    print(f"[bench] done at {time.strftime('%H:%M:%S')}; load {os.getloadavg()[0]:.2f}")
     return 0
 
 

@@ -2,8 +2,9 @@
 
 Flies one scenario (default: helix (47), realistic profile, lab-fan gusts) with each controller of a comparison
 file (configs/compare/helix47.toml: per controller, a companion config and overrides; [compare.overrides] is
-merged into every controller that flies the scenario's companion) over n seeded trials with the in-process
-simulator (qfc.sim), and prints per controller:
+merged into every controller that flies the scenario's companion) over n seeded trials, the n trials of a
+controller on one vehicle as one batch flight (qfc.studies.batch: trial i is the in-process flight of seed i,
+qfc.sim, at a fraction of its cost), and prints per controller:
 
 - min / mean / max after t_o of the trial-averaged RMS index (21) for x, y, z, the position norm and psi:
   the index functions F_i(t) of the n_t trials are averaged sample-wise first, F_bar(t) = (1/n_t) sum F_i(t),
@@ -162,7 +163,8 @@ class Trial:
 
 
 def fly_trial(args: tuple) -> Trial:
-    """Fly one trial: ``(scenario, entry, seed, duration, window[, profile, draw])``."""
+    """Fly one trial: ``(scenario, entry, seed, duration, window[, profile, draw])`` (a single flight,
+    qfc.sim.simulate; :func:`fly_trials` flies them as one batch)."""
     from qfc.sim import simulate
 
     scenario, entry, seed, duration, window, *rest = args
@@ -170,15 +172,48 @@ def fly_trial(args: tuple) -> Trial:
     plant = plant_overrides(scenario, profile, draw, entry.plant)
     truth, stack = simulate(scenario, entry.overrides, plant or None, duration=duration, seed=seed,
                             companion=entry.companion)
+    return _trial(truth, stack.trajectory, _reference(truth["t"], stack.trajectory), window,
+                  stack.saturated_ticks, stack.nonfinite_outputs, draw, seed, _floor(scenario, plant))
+
+
+def fly_trials(args: tuple) -> list[Trial]:
+    """Fly the trials of one controller on one drawn vehicle, one per seed, as one batch flight
+    (qfc.studies.batch.fly_batch): ``(scenario, entry, seeds, duration, window, profile, draw)``. Trial i is
+    :func:`fly_trial` of seed i (tests/test_compare_batch.py), at the batch's cost per flight."""
+    from qfc.studies.batch import fly_batch
+
+    scenario, entry, seeds, duration, window, profile, draw = args
+    plant = plant_overrides(scenario, profile, draw, entry.plant)
+    flight = fly_batch(scenario, seeds, duration, entry.companion, entry.overrides, plant or None)
     floor = _floor(scenario, plant)
+    trajectory = flight.stack.trajectory  # every vehicle flies the same reference
+    t = flight.truth["t"][:, 0]
+    reference = _reference(t, trajectory)
+    per_vehicle = len(flight.stacks) > 1  # a lossy link: one one-vehicle stack per vehicle
+    trials = []
+    for i, seed in enumerate(flight.seeds):
+        stack, row = (flight.stacks[i], 0) if per_vehicle else (flight.stack, i)
+        trials.append(_trial(flight.vehicle(i), trajectory, reference, window,
+                             int(stack.saturated_by_vehicle[row]), int(stack.nonfinite_by_vehicle[row]), draw,
+                             seed, floor))
+    return trials
+
+
+def _reference(t: np.ndarray, trajectory: Any) -> np.ndarray:
+    """(n, 4): x_d, y_d, z_d, psi_d at the times ``t``."""
+    return np.array([np.concatenate([r[0], [r[3]]]) for r in (trajectory.point(ti) for ti in t)])
+
+
+def _trial(truth: dict[str, np.ndarray], trajectory: Any, reference: np.ndarray, window: float, saturated: int,
+           nonfinite: int, draw: int | None, seed: int, floor: float) -> Trial:
+    """One flight's :class:`Trial` from its truth log: the RMS index (21) per axis and the logged series."""
     t = truth["t"]
-    errors = tracking_errors(truth, stack.trajectory)
+    errors = tracking_errors(truth, trajectory)
     index = {axis: rms_index(t, errors[axis], window) for axis in AXES}
-    ref = np.array([np.concatenate([r[0], [r[3]]]) for r in (stack.trajectory.point(ti) for ti in t)])
-    return Trial(t, index, np.column_stack([truth["x"], truth["y"], truth["z"]]), ref, truth["psi"],
+    return Trial(t, index, np.column_stack([truth["x"], truth["y"], truth["z"]]), reference, truth["psi"],
                  np.column_stack([truth["phi"], truth["theta"]]),
-                 np.column_stack([truth[f"T_cmd{i}"] for i in range(1, 5)]), stack.saturated_ticks,
-                 stack.nonfinite_outputs, draw, seed, floor)
+                 np.column_stack([truth[f"T_cmd{i}"] for i in range(1, 5)]), saturated, nonfinite, draw, seed,
+                 floor)
 
 
 def _floor(scenario: str, plant: dict[str, Any]) -> float:
@@ -285,15 +320,17 @@ def run_campaign(spec: CompareSpec, trials: int | None = None, duration: float |
     window = spec.window
     draws: list[int | None] = list(spec.vehicle_draws) or [None]
     per = n * len(draws)
-    work = [(spec.scenario, e, seed0 + k, duration, window, spec.profile, d)
-            for e in entries for d in draws for k in range(n)]
+    # One batch flight per controller and drawn vehicle, its seeds the batch's vehicles (fly_trials).
+    work = [(spec.scenario, e, [seed0 + k for k in range(n)], duration, window, spec.profile, d)
+            for e in entries for d in draws]
     if jobs > 1:
         import multiprocessing as mp
 
         with mp.get_context("fork").Pool(jobs) as pool:
-            flown = pool.map(fly_trial, work)
+            groups = pool.map(fly_trials, work)
     else:
-        flown = [fly_trial(w) for w in work]
+        groups = [fly_trials(w) for w in work]
+    flown = [trial for group in groups for trial in group]
     hover = load_vehicle("qball2").hover_thrust
     return [summarize(e, flown[i * per:(i + 1) * per], spec.t0, float(np.mean(hover)))
             for i, e in enumerate(entries)]

@@ -104,6 +104,9 @@ def build_stack(scenario: str | None, config: str | None, trajectory: str | None
     return FlightStack(cfg, source, vehicle), duration
 
 
+_WARNED: set[str] = set()  # the configuration warnings this process has printed (FlightStack)
+
+
 def picture_quiet(diagnosis: Diagnosis | None, fast: FaultEstimate | None) -> bool:
     """Neither diagnoser says anything: no detection (40), no alarm, no suspected rotor (every vehicle)."""
     if diagnosis is not None and (np.any(diagnosis.detected) or np.any(diagnosis.alarms)):
@@ -145,7 +148,9 @@ class FlightStack:
         check = getattr(self.diagnoser, "companion_warnings", None)
         self.warnings: list[str] = check(config) if check is not None else []
         for text in self.warnings if not quiet else ():
-            print(f"qfc: warning: {text}", file=sys.stderr, flush=True)
+            if text not in _WARNED:  # once per process: a campaign builds a stack per batch of flights
+                _WARNED.add(text)
+                print(f"qfc: warning: {text}", file=sys.stderr, flush=True)
         self.modules = {k: root.sub(k).string("type") for k in MODULE_SECTIONS + OPTIONAL_SECTIONS if k in config}
         self.config, self.source = config, source  # as loaded (telemetry's status queryable reports them)
         self._MT = mixer_matrix(params).T

@@ -26,6 +26,19 @@ def compiled_kernels() -> None:
     simulate("hover", duration=0.05)  # the realistic plant and the default companion, diagnosers and supervisor
 
 
+@pytest.fixture(autouse=True)
+def fresh_warnings() -> Iterator[None]:
+    """Each test starts as a new process would: no configuration warning printed yet (qfc.loop prints each one
+    once per process)."""
+    from qfc import loop
+
+    printed = set(loop._WARNED)
+    loop._WARNED.clear()
+    yield
+    loop._WARNED.clear()
+    loop._WARNED.update(printed)
+
+
 @pytest.fixture(scope="session")
 def params() -> QBall2Params:
     """The QBall2 as configs/vehicle/qball2.toml describes it."""

@@ -32,22 +32,25 @@ def _curves(ax, t: np.ndarray, ys: list[np.ndarray], label: str) -> None:
     ax.plot(t[::STRIDE], np.mean(ys, axis=0)[::STRIDE], "k-", lw=1.2, label=label)
 
 
-def save_figures(flights: list[Flight], cal: Calibration, folder: Path, title: str) -> list[Path]:
+def save_figures(flights: list[Flight], cal: Calibration | None, folder: Path, title: str) -> list[Path]:
+    """Figs 13-18 into ``folder``; ``cal`` None (the sequential diagnoser, without bounds): Fig. 13 without the
+    bounds, Fig. 14's upper panel max_n |mu_n| (not against D)."""
     folder.mkdir(parents=True, exist_ok=True)
     n = min(len(f.t) for f in flights)
     t = flights[0].t[:n]
     f0 = flights[0]
-    D = cal.bounds.D
+    D = cal.bounds.D if cal is not None else np.ones(4)
     paths = []
 
     fig, axes = plt.subplots(4, 1, sharex=True, figsize=(9, 9))
     for c, ax in enumerate(axes):
         _shade(ax, f0)
         _curves(ax, t, [f.filtered[:n, c] for f in flights], "mean")
-        ax.axhline(D[c], color="r", lw=0.8)
-        ax.axhline(-D[c], color="r", lw=0.8)
-        ax.axhline(cal.bounds.lower[c], color="b", lw=0.6, ls=":")
-        ax.axhline(cal.bounds.upper[c], color="b", lw=0.6, ls=":")
+        if cal is not None:
+            ax.axhline(D[c], color="r", lw=0.8)
+            ax.axhline(-D[c], color="r", lw=0.8)
+            ax.axhline(cal.bounds.lower[c], color="b", lw=0.6, ls=":")
+            ax.axhline(cal.bounds.upper[c], color="b", lw=0.6, ls=":")
         ax.set_ylabel(f"mu(chi_{CHANNELS[c]})")
     axes[0].set_title(f"Fig. 13: filtered residuals, +-D (red), bounds (41) (blue); {title}")
     axes[-1].set_xlabel("t [s]")
@@ -56,9 +59,10 @@ def save_figures(flights: list[Flight], cal: Calibration, folder: Path, title: s
     fig, axes = plt.subplots(2, 1, sharex=True, figsize=(9, 5))
     _shade(axes[0], f0)
     _curves(axes[0], t, [np.max(np.abs(f.filtered[:n]) / D, axis=1) for f in flights], "mean")
-    axes[0].axhline(1.0, color="r", lw=0.8)
+    if cal is not None:
+        axes[0].axhline(1.0, color="r", lw=0.8)
     axes[0].set_yscale("log")
-    axes[0].set_ylabel("max_n |mu_n| / D_n")
+    axes[0].set_ylabel("max_n |mu_n| / D_n" if cal is not None else "max_n |mu_n|")
     axes[0].set_title(f"Fig. 14: fault detection (40); {title}")
     _shade(axes[1], f0)
     _curves(axes[1], t, [f.detected[:n].astype(float) for f in flights], "fraction of seeds")

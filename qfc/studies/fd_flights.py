@@ -38,6 +38,8 @@ class Flight:
     wall: float
     vehicle: int | None = None  # the plant's [plant] vehicle_draw, where the flight set it (None: the scenario's)
     trim: dict[str, Any] | None = None  # what the diagnoser learnt of the vehicle's trim (fd.Trim.summary)
+    lost_at: float | None = None  # a recording cut at its vehicle's loss: when (score_flight reads it from truth
+    # phi, theta where they are kept)
 
     @property
     def label(self) -> str:
@@ -174,10 +176,24 @@ def _companion(scn: Scenario) -> dict[str, Any]:
 
 
 def _settings(scn: Scenario, companion: dict[str, Any]) -> tuple[dict[str, Any], str]:
+    """The [diagnoser] settings, read by its type's reader (qfc.diagnosers.fd.read_settings, or
+    qfc.diagnosers.sequential.read_settings for ``type = "sequential"``), and its bounds file ("" for a diagnoser
+    without one: ``sequential``)."""
     if "diagnoser" not in companion:
         raise ConfigError(f"{scn.source}: no [diagnoser] table; the scenario must choose the diagnoser settings")
     table = companion["diagnoser"]
+    kind = table.get("type", "reduced_ftsmo")
+    if kind == "sequential":
+        from qfc.diagnosers.sequential import read_settings as sequential_settings
+
+        return sequential_settings(Section(table, scn.source, ("diagnoser",))), ""
     return read_settings(Section(table, scn.source, ("diagnoser",))), table.get("bounds", "")
+
+
+def is_sequential(settings: dict[str, Any]) -> bool:
+    """Settings read by :func:`diagnoser_settings` belong to the ``sequential`` diagnoser (it has a CUSUM
+    threshold, the thesis's a window)."""
+    return "threshold" in settings and "window" not in settings
 
 
 def scenario_companion(scenario: str) -> dict[str, Any]:
@@ -186,7 +202,8 @@ def scenario_companion(scenario: str) -> dict[str, Any]:
 
 
 def diagnoser_settings(scenario: str) -> tuple[dict[str, Any], str]:
-    """The scenario's diagnoser settings (read_settings) and the name of its bounds file."""
+    """The scenario's diagnoser settings (its type's read_settings) and the name of its bounds file ("" where the
+    diagnoser has none)."""
     scn = load_scenario(scenario)
     return _settings(scn, _companion(scn))
 
@@ -211,6 +228,9 @@ def calibrate(scenarios: str | list[str], flights: int, seed0: int, margin: floa
             raise ConfigError(f"{other.source}: flies another companion than {scn.source}; one bounds file "
                               "belongs to one companion")
     settings, bounds_name = _settings(scn, companion)
+    if is_sequential(settings):
+        raise ConfigError(f"{scn.source} [diagnoser] type = \"sequential\": it has no bounds (41); calibrate it with "
+                          "python3 -m qfc.studies.fd_sequential calibrate (docs/fd_sharp.md)")
     if out is None:
         if not bounds_name:
             raise ConfigError(f"{scn.source} [diagnoser] bounds: missing; name the bounds file there or give --out")

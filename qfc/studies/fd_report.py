@@ -21,42 +21,76 @@ from qfc.diagnosers.reduced_ftsmo import CHANNELS
 from qfc.metrics import falling, first_after, rising, rms_index, windows
 from qfc.model import load_vehicle, mixer_matrix
 from qfc.scenario import load_scenario
-from qfc.studies.fd_flights import Flight, diagnoser_settings, flight_plan, fly_seeds, trim_text, vehicles_text
+from qfc.studies.fd_flights import (
+    Flight,
+    diagnoser_settings,
+    flight_plan,
+    fly_seeds,
+    is_sequential,
+    trim_text,
+    vehicles_text,
+)
+
+LOST_TILT_DEG = 60.0  # a vehicle past this roll or pitch is lost (qfc.studies.flights.lost, qfc campaign's default)
 
 
-def score_flight(f: Flight) -> dict:
-    """Events of one flight: onsets with delays, ends with delays, false alarms, dropouts."""
-    t = f.t
+def lost_at(f: Flight, tilt_deg: float = LOST_TILT_DEG) -> float | None:
+    """When the flight's vehicle was lost (|roll| or |pitch| past ``tilt_deg``, qfc.studies.flights.lost): from
+    the truth's phi and theta at the ticks where the flight keeps them, else the flight's own ``lost_at`` (a
+    recording cut at the loss); None: not lost (or no way to tell, as for qfc campaign's change-tick flights)."""
+    if "phi" in f.truth and "theta" in f.truth:
+        n = len(f.t)
+        tilt = np.degrees(np.maximum(np.abs(f.truth["phi"][:n]), np.abs(f.truth["theta"][:n])))
+        over = np.flatnonzero(tilt > tilt_deg)
+        if over.size:
+            return float(f.t[over[0]])
+    return f.lost_at
+
+
+def score_flight(f: Flight, tilt_deg: float = LOST_TILT_DEG) -> dict:
+    """Events of one flight: onsets with delays, ends with delays, false alarms, wrong-rotor alarms, dropouts,
+    false detections, and the loss of the vehicle.
+
+    - false alarm: A_i rising in fault-free time (every gamma_j = 0);
+    - wrong-rotor alarm: A_i rising on a healthy rotor (gamma_i = 0) while another rotor is faulty;
+    - a lost vehicle (:func:`lost_at`) is scored up to the loss and reported as lost (``lost_at``): what a
+      tumbling vehicle's residuals raise after it is no diagnosis to score."""
+    lost = lost_at(f, tilt_deg)
+    k_end = len(f.t) if lost is None else int(np.searchsorted(f.t, lost))
+    t, gamma, alarms, detected = f.t[:k_end], f.gamma[:k_end], f.alarms[:k_end], f.detected[:k_end]
     onsets, ends = [], []
-    false_alarms, dropouts = [], []
+    false_alarms, wrong_rotor, dropouts = [], [], []
+    healthy = np.all(gamma == 0, axis=1)
     for i in range(4):
-        faulty = f.gamma[:, i] > 0
+        faulty = gamma[:, i] > 0
         for start, end in windows(t, faulty):
             k0 = np.searchsorted(t, start)
-            det_was_on = bool(f.detected[k0 - 1]) if k0 > 0 else False
-            t_det = None if det_was_on else first_after(t, f.detected, start)
-            t_iso = first_after(t, f.alarms[:, i], start)
+            det_was_on = bool(detected[k0 - 1]) if k0 > 0 else False
+            t_det = None if det_was_on else first_after(t, detected, start)
+            t_iso = first_after(t, alarms[:, i], start)
             if end is not None and t_iso is not None and t_iso >= end:
                 t_iso = None
-            onsets.append({"rotor": i + 1, "at": start, "gamma": float(f.gamma[k0, i]),
+            onsets.append({"rotor": i + 1, "at": start, "gamma": float(gamma[k0, i]),
                            "detect": None if t_det is None else t_det - start, "detect_was_on": det_was_on,
                            "isolate": None if t_iso is None else t_iso - start})
             if end is not None:
-                t_off = first_after(t, f.alarms[:, i], end, value=False)
+                t_off = first_after(t, alarms[:, i], end, value=False)
                 ends.append({"rotor": i + 1, "at": end, "off": None if t_off is None else t_off - end})
-        on_edges = rising(t, f.alarms[:, i])
+        on_edges = rising(t, alarms[:, i])
         k_on = np.searchsorted(t, on_edges)
-        false_alarms += [(i + 1, float(x)) for x, k in zip(on_edges, k_on, strict=True) if not faulty[k]]
-        off_edges = falling(t, f.alarms[:, i])
+        false_alarms += [(i + 1, float(x)) for x, k in zip(on_edges, k_on, strict=True) if healthy[k]]
+        wrong_rotor += [(i + 1, float(x)) for x, k in zip(on_edges, k_on, strict=True)
+                        if not faulty[k] and not healthy[k]]
+        off_edges = falling(t, alarms[:, i])
         k_off = np.searchsorted(t, off_edges)
         dropouts += [(i + 1, float(x)) for x, k in zip(off_edges, k_off, strict=True) if faulty[k]]
-    healthy = np.all(f.gamma == 0, axis=1)
-    det_edges = rising(t, f.detected)
+    det_edges = rising(t, detected)
     false_det = [float(x) for x in det_edges if healthy[np.searchsorted(t, x)]]
-    return {"onsets": onsets, "ends": ends, "false_alarms": false_alarms, "dropouts": dropouts,
-            "false_detections": false_det,
-            "alarm_windows": [windows(t, f.alarms[:, i]) for i in range(4)],
-            "truth_windows": [windows(t, f.gamma[:, i] > 0) for i in range(4)]}
+    return {"onsets": onsets, "ends": ends, "false_alarms": sorted(false_alarms, key=lambda e: e[1]),
+            "wrong_rotor": sorted(wrong_rotor, key=lambda e: e[1]), "dropouts": dropouts,
+            "false_detections": false_det, "lost_at": lost,
+            "alarm_windows": [windows(t, alarms[:, i]) for i in range(4)],
+            "truth_windows": [windows(t, gamma[:, i] > 0) for i in range(4)]}
 
 
 def _s(x: float | None, fmt: str = "{:.3f}") -> str:
@@ -92,26 +126,37 @@ def report_fd(scenario: str, seeds: list[int], duration: float | None = None, jo
     [plant] vehicle_draw) len(seeds) seeds per vehicle, every flight its own seed from seeds[0] on."""
     scn = load_scenario(scenario)
     settings, bounds_name = diagnoser_settings(scenario)
-    cal = load_calibration(bounds_name, f"{scn.source} [diagnoser]")
+    cal = None if is_sequential(settings) else load_calibration(bounds_name, f"{scn.source} [diagnoser]")
     draws = None
     if vehicles:
         seeds, draws = flight_plan(vehicles, len(seeds), seeds[0])
     on = "" if draws is None else f" on drawn vehicles {vehicles_text(vehicles or [])}"
     print(f"qfc report fd: {scn.name} ({scn.description})\n  {len(seeds)} flights{on}, seeds {seeds[0]}..{seeds[-1]}, "
           f"{duration or scn.duration:g} s, profile {scn.profile}\n{settings_text(settings, cal)}", flush=True)
-    cal_vehicles = sorted(set(cal.provenance.get("vehicles", [])))
+    cal_vehicles = sorted(set(cal.provenance.get("vehicles", []))) if cal is not None else []
     if cal_vehicles or draws is not None:
         shared = sorted(set(cal_vehicles) & set(draws or []))
         calibrated = f"vehicles {vehicles_text(cal_vehicles)}" if cal_vehicles else "no drawn vehicle"
-        print(f"  bounds calibrated on {calibrated} (profile {cal.provenance.get('profile') or '?'}); tested on "
+        profile = cal.provenance.get("profile") if cal is not None else None
+        print(f"  bounds calibrated on {calibrated} (profile {profile or '?'}); tested on "
               f"{'vehicles ' + vehicles_text(sorted(set(draws))) if draws else 'the scenario vehicle'}; shared: "
               f"{vehicles_text(shared) if shared else 'none'}", flush=True)
     flights = fly_seeds(scenario, seeds, None, jobs, duration, vehicles=draws)
     return report_flights(scn.name, flights, settings, cal, out)
 
 
-def settings_text(settings: dict, cal: Calibration) -> str:
-    """The diagnoser settings and bounds a report was made with, as two indented lines."""
+def settings_text(settings: dict, cal: Calibration | None) -> str:
+    """The diagnoser settings and bounds a report was made with, as two indented lines (the ``sequential``
+    diagnoser, without bounds: its CUSUM settings)."""
+    if is_sequential(settings):
+        return (f"  sequential diagnoser (CUSUM/GLR, qfc/diagnosers/sequential.py): threshold "
+                f"{settings['threshold']:g}, release {settings['release_threshold']:g}, design LOE "
+                f"{settings['design_loe']:g}, sigma "
+                f"{[round(x, 5) for x in settings['sigma']]}\n  correlation {settings['correlation']:g}, residual "
+                f"dead time {settings.get('residual_delay', 0.0):g} s, lag {settings['residual_lag']:g} s, "
+                f"identification time {settings['identification_time']:g} s, settle {settings['settle_time']:g} s")
+    if cal is None:
+        raise ValueError("settings_text: the thesis's diagnoser needs its bounds")
     trim = ""
     if settings.get("trim"):
         trim = (f"\n  trim learnt {settings['trim_start']:g}-{settings['trim_end']:g} s (|g_i| <= "
@@ -123,11 +168,15 @@ def settings_text(settings: dict, cal: Calibration) -> str:
             f"{settings['trend_horizon']:g} s, model uncertainty {settings['model_uncertainty']:g}{trim}")
 
 
-def report_flights(name: str, flights: list[Flight], settings: dict, cal: Calibration,
+def report_flights(name: str, flights: list[Flight], settings: dict, cal: Calibration | None,
                    out: Path | bool | None = True) -> int:
-    """The tables (and figures) of ``qfc report fd`` for flights already flown (or replayed)."""
-    D = cal.bounds.D
+    """The tables (and figures) of ``qfc report fd`` for flights already flown (or replayed); ``cal`` None for a
+    diagnoser without bounds (``sequential``: no detectability (39), no bounds in Fig. 13)."""
     scores = [score_flight(f) for f in flights]
+    lost = [(f, sc["lost_at"]) for f, sc in zip(flights, scores, strict=True) if sc["lost_at"] is not None]
+    if lost:
+        print(f"\nLost vehicles (|roll| or |pitch| > {LOST_TILT_DEG:g} deg), scored up to the loss: "
+              + ", ".join(f"seed {f.label} at {x:.2f} s" for f, x in lost))
 
     print("\nFault onsets: delay after onset (s) of the detection flag (40) rising ('on' = already up) and of "
           "the rotor's alarm A_i")
@@ -154,11 +203,15 @@ def report_flights(name: str, flights: list[Flight], settings: dict, cal: Calibr
                 print(f"  seed {f.label:>8} rotor {i + 1}: truth {_windows_text(sc['truth_windows'][i]):<28} "
                       f"alarm {_windows_text(sc['alarm_windows'][i])}")
     n_false = sum(len(sc["false_alarms"]) for sc in scores)
+    n_wrong = sum(len(sc["wrong_rotor"]) for sc in scores)
     n_drop = sum(len(sc["dropouts"]) for sc in scores)
     n_fdet = sum(len(sc["false_detections"]) for sc in scores)
-    print(f"\nFalse alarms (A_i rising while gamma_i = 0): {n_false} over {len(flights)} flights"
+    print(f"\nFalse alarms (A_i rising in fault-free time, every gamma_j = 0): {n_false} over {len(flights)} flights"
           + (": " + ", ".join(f"seed {f.label} rotor {r} at {x:.2f} s" for f, sc in zip(flights, scores, strict=True)
                               for r, x in sc["false_alarms"]) if n_false else ""))
+    print(f"Wrong-rotor alarms (A_i rising on a healthy rotor while another is faulty): {n_wrong}"
+          + (": " + ", ".join(f"seed {f.label} rotor {r} at {x:.2f} s" for f, sc in zip(flights, scores, strict=True)
+                              for r, x in sc["wrong_rotor"]) if n_wrong else ""))
     print(f"Dropouts (A_i falling while gamma_i > 0): {n_drop}"
           + (": " + ", ".join(f"seed {f.label} rotor {r} at {x:.2f} s" for f, sc in zip(flights, scores, strict=True)
                               for r, x in sc["dropouts"]) if n_drop else ""))
@@ -175,7 +228,7 @@ def report_flights(name: str, flights: list[Flight], settings: dict, cal: Calibr
         n_out = sum(bool(f.trim["out_of_range"]) for f in trims)
         print(f"  trims outside +-{trims[0].trim['limit']:g} (a fault present from the start): {n_out} of {len(trims)}")
 
-    det = detectability(flights[0], D)
+    det = detectability(flights[0], cal.bounds.D) if cal is not None else []
     if det:
         print(f"\nDetectability (39) (seed {flights[0].label}, means over each fault window): ||f|| vs "
               "2||M^-1 zeta^-1 D||, and max_n |(zeta M f)_n| / D_n (> 1: the fault alone leaves the bounds)")
@@ -204,7 +257,8 @@ def report_flights(name: str, flights: list[Flight], settings: dict, cal: Calibr
         ok = [d for d in ds if d is not None]
         print(f"  end rotor {rotor} at {at:.2f} s: alarm off in {len(ok)}/{len(ds)} flights"
               + (f", delay mean {np.mean(ok):.3f} s, max {np.max(ok):.3f} s" if ok else ""))
-    print(f"  false alarms {n_false}, dropouts {n_drop}, false detections {n_fdet}; "
+    print(f"  lost {len(lost)} of {len(flights)}, false alarms {n_false}, wrong-rotor alarms {n_wrong}, dropouts "
+          f"{n_drop}, false detections {n_fdet}; "
           f"wall {sum(f.wall for f in flights):.0f} s for {len(flights)} flights")
 
     if out:
@@ -217,25 +271,34 @@ def report_flights(name: str, flights: list[Flight], settings: dict, cal: Calibr
 
 
 def identification_table(flights: list[Flight]) -> list[dict]:
-    """Table 7's rows. Each flight's e_RMS (48) is taken on its own ticks and then read on the first flight's
-    (a link that drops frames gives every flight other ticks; (20) averages at equal times)."""
-    t = flights[0].t
-    n = len(t)
-    end_t = min(float(f.t[-1]) for f in flights)
-    n = int(np.searchsorted(t, end_t, side="right"))
+    """Table 7's rows. Each flight's e_RMS (48) is taken on its own ticks and then read on the reference flight's
+    (the longest; a link that drops frames gives every flight other ticks; (20) averages at equal times). A lost
+    vehicle (:func:`lost_at`) counts up to its loss only: the mean over seeds at each time is over the flights
+    still flying then."""
+    ref = max(flights, key=lambda f: float(f.t[-1]) if lost_at(f) is None else lost_at(f))
+    t = ref.t
+    ends = [float(f.t[-1]) if lost_at(f) is None else lost_at(f) for f in flights]
+    alive_end = min((float(f.t[-1]) for f in flights if lost_at(f) is None), default=float(t[-1]))
+    n = int(np.searchsorted(t, alive_end, side="right"))
     rows = []
     for i in range(4):
-        for start, end in windows(t[:n], flights[0].gamma[:n, i] > 0):
+        for start, end in windows(t[:n], ref.gamma[:n, i] > 0):
             m = (t[:n] >= start) & (t[:n] < (end if end is not None else np.inf))
-            e_rms = np.array([np.interp(t[:n], f.t, rms_index(f.t, f.gamma[:, i] - f.loe_estimate[:, i], 1.0))
-                              for f in flights])
-            mean_curve = e_rms.mean(axis=0)[m]
-            gamma = float(np.median(flights[0].gamma[:n, i][m]))
+            e_rms = np.array([np.where(t[:n] < stop, np.interp(t[:n], f.t, rms_index(
+                f.t, f.gamma[:, i] - f.loe_estimate[:, i], 1.0)), np.nan)
+                for f, stop in zip(flights, ends, strict=True)])
+            flying = ~np.all(np.isnan(e_rms[:, m]), axis=0)
+            if not flying.any():
+                continue
+            mean_curve = np.nanmean(e_rms[:, m][:, flying], axis=0)
+            gamma = float(np.median(ref.gamma[:n, i][m]))
             rows.append({"rotor": i + 1, "window": f"[{start:.0f},{'end' if end is None else f'{end:.0f}'})",
                          "gamma": gamma, "mean": float(mean_curve.mean()), "min": float(mean_curve.min()),
                          "percent": 100.0 * float(mean_curve.mean()) / gamma,
-                         "per_seed": [float(e[m].mean()) for e in e_rms]})
+                         "per_seed": [float(np.nanmean(e[m])) if not np.all(np.isnan(e[m])) else float("nan")
+                                      for e in e_rms]})
     return rows
 
 
-__all__ = ["report_fd", "report_flights", "settings_text", "score_flight", "windows", "CHANNELS"]
+__all__ = ["report_fd", "report_flights", "settings_text", "score_flight", "lost_at", "windows", "CHANNELS",
+           "LOST_TILT_DEG"]

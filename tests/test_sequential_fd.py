@@ -186,3 +186,57 @@ def test_in_process_flight_isolates_a_fault_to_the_right_rotor():
     assert on.size and 6.0 < on[0] < 6.35
     assert abs(loe[(t > 7.0) & (t < 8.0)].mean() - 0.25) < 0.05
     assert not alarms[t > 8.5, 1].any()
+
+
+class Lagged(Synthetic):
+    """Synthetic residuals whose fault force reaches chi3 through a dead time of ``delay`` ticks and a first-order
+    lag ``tau`` (what the reduced FT-SMO shows of a loss, docs/fd_sharp.md)."""
+
+    def __init__(self, seed: int, delay: int, tau: float, **kw):
+        super().__init__(seed, **kw)
+        self.queue = [np.zeros((1, 4))] * delay
+        self.shown = np.zeros((1, 4))
+        self.a = np.exp(-DT / tau)
+
+    def tick(self, gamma: np.ndarray, z: float = HOVER_Z, scale: float = 1.0) -> Diagnosis:
+        self.queue.append(gamma * self.T)
+        f = self.queue.pop(0)
+        self.shown = self.a * self.shown + (1.0 - self.a) * f
+        chi3 = self.offset - np.einsum("nci,ni->nc", self.G, self.shown) + scale * SIGMA * self.rng.standard_normal(
+            (self.n, 4))
+        return self.diag.decide(chi3, np.full(self.n, z), self.eta1, self.T, DT)
+
+
+@pytest.mark.parametrize("rotor", [0, 3])
+def test_identification_models_the_dead_time_and_finds_the_onset(rotor):
+    # A 10 % loss seen through 0.05 s of dead time and a 0.1 s lag: with the model (residual_delay, onset_search)
+    # the onset fit lands within a few ticks of the true onset and gamma_hat is within 20 % by 0.2 s, within 3 %
+    # on average from 0.3 s to 1.5 s. Without the dead time in the model the Kalman filter, started at Page's
+    # change time with y = 0, must explain a residual already rising: it overshoots.
+    errs = {}
+    for model in ("dead time", "none"):
+        kw = dict(residual_delay=0.05, residual_lag=0.1, onset_search=0.1) if model == "dead time" else \
+            dict(residual_delay=0.0, residual_lag=0.1, onset_search=0.0)
+        s = Lagged(seed=20 + rotor, delay=25, tau=0.1, **kw)
+        s.run(2.0)
+        onset_tick = s.diag.tick + 1
+        gamma = np.zeros(4)
+        gamma[rotor] = 0.1
+        ds = s.run(1.5, gamma)
+        est = np.array([d.loe_estimate[0, rotor] for d in ds])
+        t = (np.arange(len(ds)) + 1) * DT
+        assert ds[-1].alarms[0, rotor] and not np.delete(ds[-1].alarms[0], rotor).any()
+        errs[model] = (est, t, int(s.diag.onset[0, rotor]) - onset_tick)
+    est, t, onset_err = errs["dead time"]
+    assert abs(onset_err) <= 5
+    assert abs(est[int(round(0.2 / DT)) - 1] - 0.1) <= 0.02
+    assert np.abs(est[t >= 0.3] - 0.1).mean() <= 0.003
+    old, _, _ = errs["none"]
+    early = (t >= 0.1) & (t <= 0.3)
+    assert np.abs(old[early] - 0.1).mean() > np.abs(est[early] - 0.1).mean()
+
+
+def test_dead_time_and_onset_search_must_fit_the_buffer():
+    with pytest.raises(ConfigError):
+        read_settings(Section({"residual_delay": 0.3, "onset_search": 0.25, "onset_buffer": 0.5}, "test",
+                              ("diagnoser",)))

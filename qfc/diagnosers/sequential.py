@@ -42,18 +42,26 @@ Notation, per vehicle and tick k (residual channels c = z, phi, theta, psi; roto
    likelihood-ratio form of Algorithms 1-2's choice among the four signatures); the others' sums restart
    (they carried the alarmed rotor's cross-talk), so a second, simultaneous fault is alarmed on what the first
    does not explain. The onset estimate is the last tick at which S_j was 0 (Page's change time).
-4. Identification (fast and unbiased, instead of (45)): the residual generator shows a loss through a lag
-   (the rotor lag and the FT-SMO's convergence; measured on a calibration flight: dead time 0.06 s, then first
-   order, tau 0.14 s, ``residual_lag``), so a Kalman filter (Kalman 1960) per alarmed rotor on the model
+4. Identification (fast and unbiased, instead of (45)): the residual generator shows a loss through a dead time
+   and a lag (the FT-SMO's convergence; measured on calibration fault flights: dead time D = 0.05 s
+   (``residual_delay``), then first order, tau 0.13 s at a 20 % loss (``residual_lag``); the lag grows with the
+   loss, 0.09 s at 10 % to 0.25 s at 30 %: one model is a compromise, docs/fd_sharp.md), so a Kalman filter
+   (Kalman 1960) per alarmed rotor on the model
 
-       gamma_k+1 = gamma_k + w_k,   y_k+1 = a y_k + (1 - a) T_k gamma_k,   f^(i)_i,k = y_k + v_k,
-       a = exp(-dt / residual_lag),  var v = c / (g_i' W g_i),  var w = (var v / T^2) (dt / identification_time)^2
+       gamma_k+1 = gamma_k + w_k,   y_k+1 = a y_k + (1 - a) u_k gamma_k,   f^(i)_i,k = y_k + v_k,
+       u_k = T_(k-D) 1[k - D >= theta],   a = exp(-dt / residual_lag),
+       var v = c / (g_i' W g_i),   var w = (var v / T^2) (dt / identification_time)^2
 
-   (y: the fault force the residuals show, f = gamma T against the expected thrust T; the random walk's
-   intensity makes the filter's steady time constant about ``identification_time``) estimates gamma ahead of
-   the lagging residual and without the bias of a moving average. At the alarm it runs over the buffered ticks
-   since the estimated onset from a vague prior (gamma 0 +- 1, y = 0); the fault-free level b is rolled back to
-   its value at that onset. ``loe_interval`` is the 95 % half-width 1.96 sqrt(P_gamma).
+   (y: the fault force the residuals show, f = gamma T against the expected thrust T, reaching the residuals D
+   ticks after the onset theta; the random walk's intensity makes the filter's steady time constant about
+   ``identification_time``) estimates gamma ahead of the lagging residual and without the bias of a moving
+   average. The onset theta is the maximum-likelihood change time of the GLR for a change of this dynamic
+   profile (Willsky and Jones 1976; Basseville and Nikiforov 1993, Sec. 7.2): over the ``onset_search`` s before
+   Page's change time (which lags the onset by about the dead time), the theta that maximises
+   (sum_k s_(k-theta) x_k)^2 / sum_k s_(k-theta)^2 with the model's unit-loss profile s_m = 1 - a^(m - D)
+   (m > D). At the alarm the filter runs over the buffered ticks since theta from a vague prior (gamma 0 +- 1,
+   y = 0); the fault-free level b is rolled back to its value at theta. ``loe_interval`` is the 95 % half-width
+   1.96 sqrt(P_gamma).
 5. Release (two-sided rule: a second, downward CUSUM per alarmed rotor, Page 1954's two-sided scheme): the
    log-likelihood ratio of "the loss is gone" N(0, sigma^2) against "the loss as identified" N(m, sigma^2),
    m = (a y + (1 - a) T gamma_hat) / T the level the filter expects the residuals to show now,
@@ -73,9 +81,9 @@ Notation, per vehicle and tick k (residual channels c = z, phi, theta, psi; roto
    initialised as the mean of chi3) and touching down (the moment it is no longer airborne) nothing
    accumulates and nothing is alarmed: S, R, the alarms, gamma_hat and b are reset.
 
-Calibration (qfc.studies.fd_sequential.calibrate, ``python3 -m qfc.studies.fd_sequential calibrate``): fault-free flights,
-seeds apart from every evaluation seed: s_c the RMS of e over the active ticks; c from the variance of 0.5 s means
-of x against var x / n; h = release_threshold = (1 + margin) x the largest S_j seen.
+Calibration (qfc.studies.fd_sequential.calibrate, ``python3 -m qfc.studies.fd_sequential calibrate``): fault-free
+flights, seeds apart from every evaluation seed: s_c the RMS of e over the active ticks; c from the variance of
+0.5 s means of x against var x / n; h = release_threshold = (1 + margin) x the largest S_j seen.
 """
 
 from __future__ import annotations
@@ -94,8 +102,8 @@ from qfc.registry import register
 
 KEYS = {"type", "delta", "recursive_coefficients", "discretization", "sigma", "sigma_scale", "model_uncertainty",
         "design_loe", "threshold", "release_threshold", "release_hold", "baseline_time", "baseline_init",
-        "identification_time", "residual_lag", "correlation", "floor", "min_height", "min_thrust_ratio",
-        "settle_time", "min_thrust", "onset_buffer"}
+        "identification_time", "residual_lag", "residual_delay", "onset_search", "correlation", "floor",
+        "min_height", "min_thrust_ratio", "settle_time", "min_thrust", "onset_buffer"}
 Z95 = 1.959964  # two-sided 95 % normal quantile
 
 
@@ -117,6 +125,8 @@ def read_settings(s: Section) -> dict[str, Any]:
         "baseline_init": s.number("baseline_init", 0.5, lo=0.0, lo_open=True),
         "identification_time": s.number("identification_time", 1.0, lo=0.0, lo_open=True),
         "residual_lag": s.number("residual_lag", 0.14, lo=0.0),
+        "residual_delay": s.number("residual_delay", 0.0, lo=0.0),
+        "onset_search": s.number("onset_search", 0.0, lo=0.0),
         "correlation": s.number("correlation", 1.0, lo=0.0, lo_open=True),
         "floor": s.number("floor", 0.0),
         "min_height": s.number("min_height", 0.15, lo=0.0),
@@ -127,6 +137,9 @@ def read_settings(s: Section) -> dict[str, Any]:
     }
     if any(x <= 0 for x in out["delta"] + out["sigma"] + out["sigma_scale"]):
         raise ConfigError(f"{s.where} delta, sigma, sigma_scale: every value must be > 0")
+    if out["residual_delay"] + out["onset_search"] >= out["onset_buffer"]:
+        raise ConfigError(f"{s.where} residual_delay + onset_search: {out['residual_delay']:g} + "
+                          f"{out['onset_search']:g} s must be shorter than onset_buffer ({out['onset_buffer']:g} s)")
     if out["baseline_init"] > out["settle_time"]:
         raise ConfigError(f"{s.where} baseline_init: {out['baseline_init']:g} must not exceed settle_time "
                           f"({out['settle_time']:g})")
@@ -160,6 +173,8 @@ class SequentialDiagnoser:
         self.track = dt / st["identification_time"]
         self.c = st["correlation"]
         self.K = max(2, int(round(st["onset_buffer"] / dt)))
+        self.D = int(round(st["residual_delay"] / dt))  # dead time, ticks
+        self.search = int(round(st["onset_search"] / dt))
         self.hold_ticks = int(round(st["release_hold"] / dt))
         self.reset_all()
 
@@ -179,6 +194,8 @@ class SequentialDiagnoser:
         self.Pyy = np.zeros((n, 4))
         self.y = np.zeros((n, 4))  # the lagged fault force the residuals show (N)
         self.last_zero = np.zeros((n, 4), dtype=np.int64)
+        self.onset = np.zeros((n, 4), dtype=np.int64)  # estimated onset tick of each alarmed loss
+        self.window_start = np.zeros(n, dtype=np.int64)  # first tick whose buffered x may belong to a fault
         self.baseline = np.zeros((n, 4))
         self.init_sum = np.zeros((n, 4))
         self.init_count = np.zeros(n)
@@ -204,6 +221,7 @@ class SequentialDiagnoser:
         self.airborne_time[mask] = 0.0
         self.active[mask] = False
         self.last_zero[mask] = self.tick
+        self.window_start[mask] = self.tick
 
     def reacquire(self, samples: int) -> None:
         """After a gap in the poses: the residual observer restarts from the measurements and every vehicle
@@ -246,6 +264,7 @@ class SequentialDiagnoser:
             self.baseline[arming] = self.init_sum[arming] / np.maximum(self.init_count[arming, None], 1.0)
             self.active[arming] = True
             self.last_zero[arming] = self.tick
+            self.window_start[arming] = self.tick
         active = self.active & airborne
 
         # 1.-2. Residual change; per rotor j the weighted least squares over the alarmed set A and j (the
@@ -280,17 +299,18 @@ class SequentialDiagnoser:
         # 5. Release: downward CUSUM on the alarmed rotors against the level the identified loss should show
         # now (the Kalman model's lagged y / T); the filter (4.) updates while R = 0, predicts only otherwise.
         alarmed = self.alarms & run
-        expect = (self.lag * self.y + (1.0 - self.lag) * T * self.gamma) / Tsafe
+        expect = (self.lag * self.y + (1.0 - self.lag) * self._lag_input(T) * self.gamma) / Tsafe
         changing = (alarmed & (x < expect - 0.5 * self.nu)).any(axis=1)  # an alarmed loss seems to be ending
         if alarmed.any():
             incr = (expect / var_eff) * (0.5 * expect - x)
             self.R = np.where(alarmed, np.maximum(0.0, self.R + incr), self.R)
             update = alarmed & (self.R <= 0.0)
-            self._kalman(update, T, f_own, 1.0 / gWg, predict=alarmed & ~update)
+            self._kalman(update, T, f_own, 1.0 / gWg, predict=alarmed & ~update, u=self._lag_input(T))
             released = alarmed & (self.R > self.h_release)
             if released.any():
                 self.alarms &= ~released
                 self.hold_until[released.any(axis=1)] = self.tick + self.hold_ticks
+                self.window_start[released.any(axis=1)] = self.tick
                 for arr in (self.gamma, self.P, self.Pgy, self.Pyy, self.y, self.R, self.S):
                     arr[released] = 0.0
                 self.last_zero[released] = self.tick
@@ -325,15 +345,26 @@ class SequentialDiagnoser:
         self.x_last, self.var_last = x, var
         return Diagnosis(chi3, e, detected, self.alarms.copy(), loe * T, loe, interval)
 
+    def _lag_input(self, T: np.ndarray) -> np.ndarray:
+        """The thrust that drives the lag of the identification model now (module docstring, 4.): T_(k-D) (the
+        expected thrust ``residual_delay`` ago, from the buffer) once the loss has had D ticks since its estimated
+        onset to reach the residuals, else 0; (N, 4)."""
+        if self.D == 0:
+            return np.where(self.tick >= self.onset, T, 0.0)
+        past = self.hist_T[:, (self.tick - self.D) % self.K]
+        return np.where(self.tick - self.D >= self.onset, past, 0.0)
+
     def _kalman(self, mask: np.ndarray, T: np.ndarray, f: np.ndarray, var_f: np.ndarray | float,
-                predict: np.ndarray | None = None) -> None:
+                predict: np.ndarray | None = None, u: np.ndarray | None = None) -> None:
         """One Kalman step for the rotors ``mask`` (N, 4) of the model (module docstring, 4.)
 
-            gamma_k+1 = gamma_k + w,   y_k+1 = a y_k + (1 - a) T_k gamma_k,   f_A,k = y_k + v,
+            gamma_k+1 = gamma_k + w,   y_k+1 = a y_k + (1 - a) u_k gamma_k,   f_A,k = y_k + v,
 
-        a = exp(-dt / residual_lag), var v = R = c / (g' W g), var w = (R / T^2) (dt / identification_time)^2."""
+        a = exp(-dt / residual_lag), u_k = T_(k-D) 1[k - D >= onset] (``u``: the lag's input, the expected thrust
+        D = residual_delay ago once the loss has reached the residuals; default T: no dead time), var v = R =
+        c / (g' W g), var w = (R / T^2) (dt / identification_time)^2."""
         a = self.lag
-        b = (1.0 - a) * T
+        b = (1.0 - a) * (T if u is None else u)
         R = self.c * var_f
         q = R / np.maximum(T * T, 1e-6) * self.track ** 2
         g, y = self.gamma, self.y
@@ -353,25 +384,51 @@ class SequentialDiagnoser:
         if predict is not None:  # gamma held, y follows the model (the level the release test expects)
             self.y = np.where(predict, y_p, self.y)
 
+    def onset_fit(self, v: int, i: int) -> int:
+        """The onset tick of rotor i's loss on vehicle v (module docstring, 4.): the maximum-likelihood change time
+        of the GLR for a change of known dynamic profile (Willsky and Jones 1976; Basseville and Nikiforov 1993,
+        Sec. 7.2): over the candidates theta from ``onset_search`` s before Page's change time (the last zero of
+        S_i) to it, within the buffer and the flight's current window, the one that maximises
+
+            (sum_k s_(k - theta) x_i,k)^2 / sum_k s_(k - theta)^2,   s_m = 1 - a^(m - D) for m > D, else 0,
+
+        the profile the identification model gives a unit loss starting at theta (dead time D ticks, lag a)."""
+        lz = int(self.last_zero[v, i])
+        first = max(int(self.window_start[v]), self.tick - self.K + 1, lz - self.search)
+        if self.search <= 0 or lz <= first:
+            return max(lz, first)
+        ticks = np.arange(first, self.tick + 1)
+        xs = self.hist_x[v, ticks % self.K, i]
+        thetas = np.arange(first, lz + 1)
+        m = np.maximum(ticks[None, :] - thetas[:, None] - self.D, 0)
+        prof = np.where(m > 0, 1.0 - self.lag ** m, 0.0)  # (thetas, ticks)
+        num, den = prof @ xs, (prof * prof).sum(axis=1)
+        llr = np.where((den > 0) & (num > 0), num * num / np.maximum(den, 1e-12), -np.inf)
+        return int(thetas[int(np.argmax(llr))]) if np.isfinite(llr).any() else lz
+
     def _raise(self, v: int, i: int, var_f: float) -> None:
-        """Alarm rotor i of vehicle v: roll the baseline back to the estimated onset, run the Kalman filter of
-        gamma over the buffered ticks since then from a vague prior (gamma 0 +- 1, y = 0: the fault force was 0
-        before the onset), restart the other rotors' sums."""
-        back = min(self.tick - int(self.last_zero[v, i]), self.K - 1)
-        slots = (self.tick - np.arange(back, -1, -1)) % self.K  # oldest first
-        onset_slot = slots[0]
+        """Alarm rotor i of vehicle v: estimate the onset (:meth:`onset_fit`), roll the baseline back to it, run the
+        Kalman filter of gamma over the buffered ticks since then from a vague prior (gamma 0 +- 1, y = 0: the
+        fault force was 0 before the onset; the lag's input 0 until D ticks after it), restart the other rotors'
+        sums."""
+        theta = self.onset_fit(v, i)
+        self.onset[v, i] = theta
+        ticks = np.arange(theta, self.tick + 1)  # oldest first
         mask = np.zeros((self.n, 4), dtype=bool)
         mask[v, i] = True
         self.gamma[v, i], self.y[v, i] = 0.0, 0.0
         self.P[v, i], self.Pgy[v, i], self.Pyy[v, i] = 1.0, 0.0, self.c * var_f
         Tfull = np.ones((self.n, 4))
         ffull = np.zeros((self.n, 4))
-        for sl in slots:
+        ufull = np.zeros((self.n, 4))
+        for kk in ticks:
+            sl = kk % self.K
             Tfull[v, i] = self.hist_T[v, sl, i]
             ffull[v, i] = self.hist_x[v, sl, i] * max(self.hist_T[v, sl, i], self.settings["min_thrust"])
-            self._kalman(mask, Tfull, ffull, var_f)
+            ufull[v, i] = self.hist_T[v, (kk - self.D) % self.K, i] if kk - self.D >= theta else 0.0
+            self._kalman(mask, Tfull, ffull, var_f, u=ufull)
         if not self.alarms[v].any():
-            self.baseline[v] = self.hist_b[v, onset_slot]
+            self.baseline[v] = self.hist_b[v, theta % self.K]
         self.alarms[v, i] = True
         self.R[v, i] = 0.0
         others = ~self.alarms[v]

@@ -10,6 +10,11 @@ qfc.studies.fd_report.score_flight and identification_table, the scoring of ``qf
     python3 -m qfc.studies.fd_sequential record fdsharp_sequence --seeds 5 --out runs/fdsharp/sequence
     python3 -m qfc.studies.fd_sequential calibrate runs/fdsharp/cal47 runs/fdsharp/cal73 runs/fdsharp/calto
     python3 -m qfc.studies.fd_sequential compare runs/fdsharp/sequence [--set threshold=80]
+    python3 -m qfc.studies.fd_sequential tradeoff --fault-free runs/fdsharp2/cal_* --faults runs/fdsharp2/calfault10 \
+        --thresholds 0.1 0.5 2
+
+``record`` flies all seeds in one batch flight (qfc.studies.batch, the engine of ``qfc campaign``; ``--single``: one
+in-process flight per seed); the replays are batched over the vehicle axis.
 """
 
 from __future__ import annotations
@@ -70,43 +75,97 @@ def replay(diag: SequentialDiagnoser, inputs: np.ndarray, bandwidth: float, dt: 
     return out
 
 
-def _replay_one(rec: dict[str, Any], settings: dict[str, Any]) -> dict[str, np.ndarray]:
+def replay_batch(diag: Any, recs: list[dict[str, Any]]) -> list[dict[str, np.ndarray]]:
+    """Run one N-vehicle diagnoser ``diag`` (N = len(recs); the thesis's or the sequential) over N recordings at
+    once, vehicle j on recording j (:func:`replay`'s columns, per recording; a shorter recording is padded with
+    its last row, which is cut off again). The diagnosers are vectorised over the vehicle axis, so this is the
+    replay of each recording alone up to the last bits of the batched kernels (einsum, solve)."""
+    from qfc.actuators import RotorModel
+
+    dt, bandwidth = recs[0]["dt"], recs[0]["bandwidth"]
+    if any(r["dt"] != dt or r["bandwidth"] != bandwidth for r in recs):
+        raise ValueError("replay_batch: the recordings have different periods or rotor models")
+    lengths = [len(r["inputs"]) for r in recs]
+    K, N = max(lengths), len(recs)
+    inp = np.empty((K, N, recs[0]["inputs"].shape[1]))
+    for j, r in enumerate(recs):
+        a = r["inputs"]
+        inp[: len(a), j], inp[len(a):, j] = a, a[-1]
+    model = RotorModel(N, bandwidth)
+    seq = isinstance(diag, SequentialDiagnoser)
+    names = ("residuals", "filtered", "fault_estimate", "loe_estimate") + (("S", "x", "var", "interval") if seq
+                                                                            else ())
+    out = {k: np.zeros((K, N, 4), dtype=np.float32 if k in ("residuals", "filtered", "S", "x", "var")
+                       else float) for k in names}
+    out["alarms"] = np.zeros((K, N, 4), dtype=bool)
+    out["detected"] = np.zeros((K, N), dtype=bool)
+    out["active"] = np.zeros((K, N), dtype=bool)
+    for k in range(K):
+        row = inp[k]
+        d = diag.step(Measurement(float(row[0, 0]), row[:, 1:4], row[:, 4:7]), None, model.thrust.copy(), dt)
+        model.step(row[:, 7:11], dt)
+        out["residuals"][k], out["filtered"][k] = d.residuals, d.filtered
+        out["fault_estimate"][k], out["loe_estimate"][k] = d.fault_estimate, d.loe_estimate
+        out["alarms"][k], out["detected"][k] = d.alarms, d.detected
+        if seq:
+            out["S"][k], out["x"][k], out["var"][k] = diag.statistic, diag.x_last, diag.var_last
+            out["interval"][k], out["active"][k] = d.loe_interval, diag.active
+    return [{key: arr[: lengths[j], j] for key, arr in out.items()} for j in range(N)]
+
+
+def _batches(recs: list[dict[str, Any]], size: int = 25) -> list[list[dict[str, Any]]]:
+    return [recs[i: i + size] for i in range(0, len(recs), size)]
+
+
+def replay_sequential_batch(recs: list[dict[str, Any]], settings: dict[str, Any],
+                            size: int = 25) -> list[dict[str, np.ndarray]]:
+    """:func:`replay_batch` of the sequential diagnoser with ``settings``, ``size`` recordings at a time."""
     from qfc.model import load_vehicle
 
-    return replay(SequentialDiagnoser(load_vehicle(), 1, rec["dt"], settings), rec["inputs"], rec["bandwidth"],
-                  rec["dt"])
+    outs: list[dict[str, np.ndarray]] = []
+    for group in _batches(recs, size):
+        outs += replay_batch(SequentialDiagnoser(load_vehicle(), len(group), group[0]["dt"], settings), group)
+    return outs
 
 
 def calibrate(recordings: list[dict[str, Any]], settings: dict[str, Any], margin: float = 0.5,
-              jobs: int = 2) -> dict[str, Any]:
+              jobs: int = 1) -> dict[str, Any]:
     """sigma, threshold, release_threshold and correlation from fault-free recorded flights (module docstring).
 
-    Two passes: the spread s_c of e = chi3 - b over the active ticks (b with the given settings), then with it
-    the largest CUSUM sums (threshold = release_threshold = (1 + margin) x max S_i) and the correlation factor
-    c = var(0.5 s means of x_i) / mean(sigma_i^2 / n)."""
+    Two passes (batched replays): the spread s_c of e = chi3 - b over the active ticks (b with the given
+    settings), then with it the largest CUSUM sums and the correlation factor c = var(0.5 s means of x_i) /
+    mean(sigma_i^2 / n). The sums scale as 1 / c exactly (the CUSUM recursion is positively homogeneous), so the
+    thresholds are set for the calibrated c: threshold = release_threshold = (1 + margin) x max S_i x c_used / c."""
+    del jobs  # one process: the replays are batched over the vehicle axis instead
     st = dict(settings)
     st["threshold"] = st["release_threshold"] = 1e30
-
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
-        outs = list(pool.map(_replay_one, recordings, [st] * len(recordings)))
-    es = [o["e"][o["active"]] for o in outs]
-    sigma = np.sqrt(np.mean(np.concatenate(es) ** 2, axis=0))
+    outs = replay_sequential_batch(recordings, st)
+    sq, cnt = np.zeros(4), 0
+    for o in outs:
+        e = o["filtered"][o["active"]].astype(float)
+        sq += (e * e).sum(axis=0)
+        cnt += len(e)
+    sigma = np.sqrt(sq / max(cnt, 1))
     st["sigma"] = sigma.tolist()
     peaks, ratios = [], []
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
-        outs = list(pool.map(_replay_one, recordings, [st] * len(recordings)))
+    outs = replay_sequential_batch(recordings, st)
     for rec, o in zip(recordings, outs, strict=True):
         a = o["active"]
-        peaks.append(o["S"][a].max(axis=0))
-        x = o["x"][a]
+        peaks.append(o["S"][a].max(axis=0) if a.any() else np.zeros(4))
+        x = o["x"][a].astype(float)
         m = max(1, int(round(0.5 / rec["dt"])))
+        if len(x) < 4 * m:  # a flight lost at take-off: (almost) nothing tested
+            continue
         blocks = x[: (len(x) // m) * m].reshape(-1, m, 4).mean(axis=1)
-        ratios.append(blocks.var(axis=0) / (o["var"][a].mean(axis=0) / m))
-    peak = np.max(np.array(peaks), axis=0)
+        ratios.append(blocks.var(axis=0) / (o["var"][a].astype(float).mean(axis=0) / m))
+    c_used = float(st["correlation"])
+    c = float(np.max(np.mean(np.array(ratios), axis=0)))
+    peak = np.max(np.array(peaks), axis=0) * c_used / c
     h = float((1.0 + margin) * peak.max())
-    return {"sigma": [float(s) for s in sigma], "threshold": h, "release_threshold": h,
-            "correlation": float(np.max(np.mean(np.array(ratios), axis=0))),
-            "peaks": [float(x) for x in peak], "per_flight_peaks": [[float(x) for x in pk] for pk in peaks]}
+    per_flight = [[float(x) * c_used / c for x in pk] for pk in peaks]
+    return {"sigma": [float(s) for s in sigma], "threshold": h, "release_threshold": h, "correlation": c,
+            "peaks": [float(x) for x in peak], "per_flight_peaks": per_flight,
+            "flights": [f"{r['meta']['scenario']}:{r['meta']['seed']}" for r in recordings]}
 
 
 def record_one(scenario: str, seed: int, out: Path) -> str:
@@ -133,6 +192,41 @@ def record_one(scenario: str, seed: int, out: Path) -> str:
     np.savez_compressed(path, inputs=data, gamma=gamma, meta=json.dumps(meta),
                         **{f"truth_{k}": truth[k][:n] for k in TRUTH_KEYS if k in truth})
     return f"{path} (max tilt {tilt:.1f} deg)"
+
+
+def record_batch(scenario: str, seeds: list[int], out: Path, duration: float | None = None) -> list[str]:
+    """:func:`record_one` for many seeds in one batch flight (qfc.studies.batch.fly_batch, the engine of
+    ``qfc campaign``): the same flight of each seed to the last bits of the vectorised kernels, at a fraction of
+    the cost; the same files (``seed<N>.npz``)."""
+    from qfc.studies.batch import fly_batch
+
+    rows: list[np.ndarray] = []
+    gammas: list[np.ndarray] = []
+    states: list[np.ndarray] = []
+
+    def tap(record, plant) -> None:
+        m = record.measurement
+        t = np.full((m.position.shape[0], 1), m.t)
+        rows.append(np.concatenate([t, m.position, m.eta1, record.rotors.thrust], axis=1))
+        gammas.append(plant.gamma.copy())
+        s = plant.state
+        states.append(np.stack([s[:, 6], s[:, 7], s[:, 2]], axis=1))
+
+    overrides = {k: v for k, v in scenario_companion(scenario).items() if k not in ("diagnoser",)}
+    overrides["diagnoser"] = {"type": "residuals"}
+    flight = fly_batch(scenario, seeds, duration, "baseline", overrides, keep_truth=False, on_tick=tap)
+    data, gamma, state = np.stack(rows, axis=1), np.stack(gammas, axis=1), np.stack(states, axis=1)
+    lines = []
+    for j, seed in enumerate(seeds):
+        tilt = float(np.degrees(np.max(np.maximum(np.abs(state[j, :, 0]), np.abs(state[j, :, 1])))))
+        meta = {"scenario": scenario, "seed": int(seed), "dt": flight.stack.dt_nominal, "max_tilt_deg": tilt,
+                "rotor_bandwidth": flight.stack.rotor_model.bandwidth, "batch": len(seeds),
+                "date": time.strftime("%Y-%m-%d %H:%M:%S UTC")}
+        path = out / f"seed{seed}.npz"
+        np.savez_compressed(path, inputs=data[j], gamma=gamma[j], meta=json.dumps(meta), truth_phi=state[j, :, 0],
+                            truth_theta=state[j, :, 1], truth_z=state[j, :, 2])
+        lines.append(f"{path} (max tilt {tilt:.1f} deg)")
+    return lines
 
 
 def load(folder: Path) -> list[dict[str, Any]]:
@@ -185,6 +279,37 @@ def replay_thesis(rec: dict[str, Any]) -> Flight:
     dt = rec["dt"]
     diag = FaultDiagnoser(load_vehicle(), 1, dt, settings, cal)
     return replay_flight(diag, rec["inputs"], rec["bandwidth"], dt, rec["meta"]["seed"], rec["gamma"], rec["truth"])
+
+
+def _as_flight(rec: dict[str, Any], o: dict[str, np.ndarray]) -> Flight:
+    f = Flight(rec["meta"]["seed"], rec["inputs"][:, 0], o["residuals"], o["filtered"], o["detected"], o["alarms"],
+               o["fault_estimate"], o["loe_estimate"], rec["gamma"], rec["truth"], 0.0,
+               lost_at=rec["meta"].get("lost_at"))
+    if "interval" in o:
+        f.interval = o["interval"]  # type: ignore[attr-defined]
+    return f
+
+
+def sequential_flights(recs: list[dict[str, Any]], settings: dict[str, Any]) -> list[Flight]:
+    """The sequential diagnoser replayed (batched) on ``recs``, as Flights for score_flight."""
+    return [_as_flight(r, o) for r, o in zip(recs, replay_sequential_batch(recs, settings), strict=True)]
+
+
+def thesis_flights(recs: list[dict[str, Any]], size: int = 25) -> list[Flight]:
+    """The thesis's diagnoser (fd_nominal's settings and bounds) replayed (batched) on ``recs``."""
+    from qfc.diagnosers.bounds import load_calibration
+    from qfc.diagnosers.fd import FaultDiagnoser
+    from qfc.diagnosers.fd import read_settings as fd_settings
+    from qfc.model import load_vehicle
+
+    table = scenario_companion(THESIS_SCENARIO)["diagnoser"]
+    settings = fd_settings(Section(table, THESIS_SCENARIO, ("diagnoser",)))
+    cal = load_calibration(table["bounds"], THESIS_SCENARIO)
+    out: list[Flight] = []
+    for group in _batches(recs, size):
+        diag = FaultDiagnoser(load_vehicle(), len(group), group[0]["dt"], settings, cal)
+        out += [_as_flight(r, o) for r, o in zip(group, replay_batch(diag, group), strict=True)]
+    return out
 
 
 def onset_metrics(f: Flight) -> list[dict[str, Any]]:
@@ -241,16 +366,16 @@ def compare(folder: Path, sets: dict[str, Any], jobs: int = 1, full: bool = Fals
     print(f"compare on {folder}: scenario {scenario}, {len(recs)} flights (seeds "
           f"{', '.join(str(r['meta']['seed']) for r in recs)}); lost (scored up to the loss): "
           f"{', '.join(lost) or 'none'}", flush=True)
-    with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
-        seq = list(pool.map(replay_sequential, recs, [settings] * len(recs)))
-        thesis = list(pool.map(replay_thesis, recs))
+    seq, thesis = sequential_flights(recs, settings), thesis_flights(recs)
     rows: dict[str, list[dict[str, Any]]] = {}
     for name, flights in (("thesis", thesis), ("sequential", seq)):
         per = [onset_metrics(f) for f in flights]
         rows[name] = [dict(r, seed=f.seed) for f, rs in zip(flights, per, strict=True) for r in rs]
         scores = [score_flight(f) for f in flights]
         rows[name + "_fa"] = [{"false_alarms": len(s["false_alarms"]), "false_det": len(s["false_detections"]),
-                               "dropouts": len(s["dropouts"]), "fa_list": s["false_alarms"]} for s in scores]
+                               "dropouts": len(s["dropouts"]), "fa_list": s["false_alarms"],
+                               "wrong": len(s["wrong_rotor"]), "wrong_list": s["wrong_rotor"],
+                               "lost_at": s["lost_at"], "seed": f.seed} for f, s in zip(flights, scores, strict=True)]
         if full:
             print(f"\n== {name}: per onset")
             print(f"{'seed':>6}{'rotor':>6}{'onset':>7}{'gamma':>6}{'detect':>8}{'isolate':>8}{'wrong':>6}"
@@ -289,33 +414,61 @@ def summary(rows: dict[str, list[dict[str, Any]]]) -> None:
                                                                                   - at) < 0.6]
             det = [None if r["detect_was_on"] else r["detect"] for r in rs]
             print(f"{f'r{rotor} {100 * gamma:.0f}% @{at:.0f}s':<16}{name:<11}{_stat(det):>18}"
-                  f"{_stat([r['isolate'] for r in rs]):>18}{sum(len(r['wrong']) for r in rs):>6}"
+                  f"{_stat([r['isolate'] for r in rs]):>18}{sum(len(r['wrong']) for r in rs):>6} "
                   f"{_stat([r['within20'] for r in rs]):>18}{100 * np.mean([r['err_all'] for r in rs]):>7.1f}"
                   f"{(t7[0]['percent'] if t7 else float('nan')):>7.1f}"
-                  f"{np.mean([r['bias'] for r in rs if r['bias'] is not None] or [np.nan]):>+8.4f}"
+                  f"{np.mean([r['bias'] for r in rs if r['bias'] is not None] or [np.nan]):>+8.4f} "
                   f"{_stat([r['release'] for r in rs]) if any(r['end'] is not None for r in rs) else '-':>18}")
     for name in ("thesis", "sequential"):
         fa = rows[name + "_fa"]
-        listed = [f"r{r} {x:.2f}s" for x_ in fa for r, x in x_["fa_list"]]
-        if listed:
-            print(f"  {name}: false alarms at " + ", ".join(listed[:20]))
-        print(f"  {name}: false alarms (A_i rising while gamma_i = 0, wrong-rotor alarms included) "
-              f"{sum(x['false_alarms'] for x in fa)}, false detections {sum(x['false_det'] for x in fa)}, "
-              f"dropouts {sum(x['dropouts'] for x in fa)}")
+        for key, what in (("fa_list", "false alarms"), ("wrong_list", "wrong-rotor alarms")):
+            listed = [f"seed {x_['seed']} r{r} {x:.2f}s" for x_ in fa for r, x in x_[key]]
+            if listed:
+                print(f"  {name}: {what} at " + ", ".join(listed[:20]))
+        lost = [f"seed {x['seed']} at {x['lost_at']:.2f} s" for x in fa if x["lost_at"] is not None]
+        print(f"  {name}: false alarms (A_i rising in fault-free time) {sum(x['false_alarms'] for x in fa)}, "
+              f"wrong-rotor alarms (a healthy rotor while another is faulty) {sum(x['wrong'] for x in fa)}, "
+              f"false detections {sum(x['false_det'] for x in fa)}, dropouts {sum(x['dropouts'] for x in fa)}; "
+              f"lost {len(lost)} ({', '.join(lost) or 'none'}; scored up to the loss)")
 
 
 def false_alarms(folder: Path, sets: dict[str, Any], jobs: int = 1) -> int:
     """Fault-free recordings: false alarms and detections of both diagnosers, and the largest CUSUM sum."""
     recs = load(folder)
     settings = sequential_settings(recs[0]["meta"]["scenario"], sets)
-    with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
-        seq = list(pool.map(replay_sequential, recs, [settings] * len(recs)))
-        thesis = list(pool.map(replay_thesis, recs))
+    seq, thesis = sequential_flights(recs, settings), thesis_flights(recs)
     for name, flights in (("thesis", thesis), ("sequential", seq)):
         sc = [score_flight(f) for f in flights]
         first = [f"seed {f.seed} r{r} {x:.1f}s" for f, s in zip(flights, sc, strict=True) for r, x in s["false_alarms"]]
         print(f"{name}: {len(flights)} flights, false alarms {sum(len(s['false_alarms']) for s in sc)} "
               f"({', '.join(first[:12])}), false detections {sum(len(s['false_detections']) for s in sc)}")
+    return 0
+
+
+def tradeoff(fault_free: list[Path], faulty: list[Path], thresholds: list[float], sets: dict[str, Any]) -> int:
+    """The trade-off curve (issue 12) of the sequential diagnoser over its threshold h (= release threshold):
+    per h, the fault-free flights (recordings ``fault_free``) whose largest CUSUM sum exceeds h, i.e. with at
+    least one false alarm (one replay with h = infinity: before any alarm the sums do not depend on h but for
+    the baseline's freeze at h / 2), and the detection delay of every onset of the fault recordings ``faulty``
+    (a replay per h). A markdown table."""
+    ff = [rec for folder in fault_free for rec in load(folder)]
+    st = sequential_settings(ff[0]["meta"]["scenario"], dict(sets, threshold=1e30, release_threshold=1e30))
+    peaks = np.array([float(o["S"][o["active"]].max()) if o["active"].any() else 0.0
+                      for o in replay_sequential_batch(ff, st)])
+    faults = {folder.name: load(folder) for folder in faulty}
+    print(f"fault-free: {len(ff)} flights of {', '.join(str(f) for f in fault_free)}; largest sum {peaks.max():.3f}")
+    print(f"| h | flights with a false alarm (of {len(ff)}) | "
+          + " | ".join(f"detect {name} mean/max (s)" for name in faults) + " |")
+    print("|---|---|" + "---|" * len(faults))
+    for h in thresholds:
+        cells = []
+        for recs in faults.values():
+            hs = sequential_settings(recs[0]["meta"]["scenario"], dict(sets, threshold=h, release_threshold=h))
+            ms = [m for f in sequential_flights(recs, hs) for m in onset_metrics(f) if not m["detect_was_on"]]
+            d = [m["detect"] for m in ms if m["detect"] is not None]
+            cells.append((f"{np.mean(d):.3f}/{np.max(d):.3f}" if d else "-")
+                         + (f" ({len(ms) - len(d)} missed)" if len(d) < len(ms) else ""))
+        print(f"| {h:g} | {int((peaks > h).sum())} | " + " | ".join(cells) + " |", flush=True)
     return 0
 
 
@@ -337,10 +490,14 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--seed0", type=int, default=1)
     r.add_argument("--out", type=Path, required=True)
     r.add_argument("--jobs", type=int, default=1)
+    r.add_argument("--single", action="store_true", help="one in-process flight per seed (qfc.sim.simulate) "
+                   "instead of one batch flight of all seeds")
+    r.add_argument("--duration", type=float, default=None)
     c = sub.add_parser("calibrate")
     c.add_argument("folders", type=Path, nargs="+")
     c.add_argument("--margin", type=float, default=0.5)
     c.add_argument("--set", nargs="*", default=[])
+    c.add_argument("--out", type=Path, default=None, help="also write the result (JSON) here")
     m = sub.add_parser("compare")
     m.add_argument("folder", type=Path)
     m.add_argument("--set", nargs="*", default=[])
@@ -350,11 +507,20 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("folder", type=Path)
     f.add_argument("--set", nargs="*", default=[])
     f.add_argument("--jobs", type=int, default=1)
+    o = sub.add_parser("tradeoff")
+    o.add_argument("--fault-free", type=Path, nargs="+", required=True)
+    o.add_argument("--faults", type=Path, nargs="*", default=[])
+    o.add_argument("--thresholds", type=float, nargs="+", required=True)
+    o.add_argument("--set", nargs="*", default=[])
     a = ap.parse_args(argv)
     if a.cmd == "record":
         a.out.mkdir(parents=True, exist_ok=True)
         seeds = list(range(a.seed0, a.seed0 + a.seeds))
         print(f"recording {a.scenario}, seeds {seeds[0]}..{seeds[-1]} -> {a.out}", flush=True)
+        if not a.single:
+            for line in record_batch(a.scenario, seeds, a.out, a.duration):
+                print(f"  {line}", flush=True)
+            return 0
         with ProcessPoolExecutor(max_workers=max(1, a.jobs)) as pool:
             for line in pool.map(record_one, [a.scenario] * len(seeds), seeds, [a.out] * len(seeds)):
                 print(f"  {line}", flush=True)
@@ -367,9 +533,14 @@ def main(argv: list[str] | None = None) -> int:
         settings = sequential_settings(recs[0]["meta"]["scenario"], parse_sets(a.set))
         res = calibrate(recs, settings, a.margin)
         print(json.dumps(res, indent=1))
+        if a.out:
+            a.out.parent.mkdir(parents=True, exist_ok=True)
+            a.out.write_text(json.dumps(res, indent=1))
         return 0
     if a.cmd == "compare":
         return compare(a.folder, parse_sets(a.set), a.jobs, a.full)
+    if a.cmd == "tradeoff":
+        return tradeoff(a.fault_free, a.faults, a.thresholds, parse_sets(a.set))
     return false_alarms(a.folder, parse_sets(a.set), a.jobs)
 
 
@@ -377,4 +548,4 @@ if __name__ == "__main__":
     raise SystemExit(main())
 
 
-__all__ = ["record_one", "load", "compare", "onset_metrics", "windows"]
+__all__ = ["record_one", "record_batch", "replay_batch", "calibrate", "load", "compare", "onset_metrics", "windows"]

@@ -235,3 +235,23 @@ def test_cluster_without_dask(monkeypatch) -> None:
     monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed -> ImportError
     with pytest.raises(OptionError, match=r"--cluster: needs Dask distributed.*qfc\[cluster\]"):
         cluster_client("tcp://127.0.0.1:1")
+
+
+def test_a_lost_vehicle_is_scored_up_to_its_loss(tmp_path: Path) -> None:
+    """The baseline (no fault tolerance) with rotor 1 off at 5.5 s tumbles: the row says when it was lost, and the
+    alarms its residuals raise while it tumbles are neither false nor wrong-rotor alarms (scored up to the loss),
+    while the same flight scored whole would count them."""
+    from qfc.studies.fd_flights import fly
+    from qfc.studies.fd_report import score_flight
+
+    path = tmp_path / "lost.toml"
+    path.write_text("[campaign]\nscenario = \"fd_nominal\"\ncompanion = \"baseline\"\nduration = 9.0\n"
+                    "rms_from = 1.0\n[seeds]\nlist = [3]\n[sweep]\nfault_rotor = [1]\nfault_loe = [1.0]\n"
+                    "fault_at = [5.5]\n")
+    spec = load_campaign(path)
+    row = run_campaign(spec, jobs=1, show_progress=False).rows[0]
+    assert row["lost"] and 5.5 < row["lost_at_s"] < 7.0, row
+    assert row["false_alarms"] == 0 and row["wrong_rotor_alarms"] == 0
+    flight = fly(spec.scenario, 3, None, spec.duration, plan(spec)[0].plant_overrides)
+    whole = score_flight(flight, tilt_deg=1e9)  # never lost: every alarm of the tumble is scored
+    assert whole["wrong_rotor"] or whole["false_alarms"]

@@ -17,12 +17,14 @@ Each chunk is scored on the fly (``on_tick``, ``keep_truth=False``: no truth is 
 
 - tracking errors against the flown trajectory as qfc.metrics.tracking_errors computes them from the truth log
   (x, y, z, psi wrapped), their RMS over t >= ``rms_from`` (metrics.index_table's ``rms``) and the peak ||e_xi||;
-- the flight is lost when |roll| or |pitch| passes ``lost_tilt_deg`` (qfc.studies.flights.lost);
-- fault diagnosis by qfc.studies.fd_report.score_flight, the scoring of ``qfc report fd``, on the flight's
-  gamma (truth), detection flag (40) and alarms A_i kept only at the ticks where one of them changes (plus the
-  first and the last tick): every quantity score_flight derives (windows, edges, the first sample after an onset
-  with a flag set, the flag before an onset) sits on such a tick, so the scores are those of the full series
-  (tests/test_campaign.py checks it against ``qfc report fd``'s own flights);
+- the flight is lost when |roll| or |pitch| passes ``lost_tilt_deg`` (qfc.studies.flights.lost), at the first
+  tick past it (``lost_at_s``);
+- fault diagnosis by qfc.studies.fd_report.score_flight, the scoring of ``qfc report fd`` (false alarms in
+  fault-free time apart from wrong-rotor alarms; a lost vehicle up to its loss: what a tumbling vehicle's residuals
+  raise is no diagnosis), on the flight's gamma (truth), detection flag (40) and alarms A_i kept only at the ticks
+  where one of them changes (plus the first and the last tick): every quantity score_flight derives (windows, edges,
+  the first sample after an onset with a flag set, the flag before an onset) sits on such a tick, so the scores are
+  those of the full series (tests/test_campaign.py checks it against ``qfc report fd``'s own flights);
 - the supervisor's outcome: the final mode and the first rotor given up.
 
 Chunks run in ``jobs`` local processes (concurrent.futures) or on a Dask distributed cluster (``--cluster``; the
@@ -63,8 +65,8 @@ PROGRESS_TICKS = 250  # a worker reports its progress every this many steps
 HEAD_COLUMNS = ("flight", "scenario", "companion", "seed", "vehicle_draw")
 RESULT_COLUMNS = (
     "rms_x", "rms_y", "rms_z", "rms_psi", "peak_error_m", "max_tilt_deg", "lost", "final_mode", "rotor_given_up",
-    "faults", "detect_s", "detect_was_on", "isolate_s", "isolated", "isolate_max_s", "false_alarms",
-    "false_alarm_first_s", "false_alarm_s", "false_detections", "dropouts",
+    "lost_at_s", "faults", "detect_s", "detect_was_on", "isolate_s", "isolated", "isolate_max_s", "false_alarms",
+    "false_alarm_first_s", "false_alarm_s", "wrong_rotor_alarms", "false_detections", "dropouts",
 )
 
 
@@ -342,8 +344,10 @@ class ChunkScorer:
     (module docstring)."""
 
     def __init__(self, n: int, trajectory: Any, rms_from: float,
-                 progress: Callable[[int], None] | None = None):
+                 progress: Callable[[int], None] | None = None, lost_tilt_deg: float = 60.0):
         self.n, self.trajectory, self.rms_from = n, trajectory, rms_from
+        self.lost_tilt = float(np.deg2rad(lost_tilt_deg))
+        self.lost_at = np.full(n, np.nan)  # sim time of the first tick past lost_tilt_deg (NaN: never)
         self.sq = np.zeros((n, 4))  # sums of e_x^2, e_y^2, e_z^2, e_psi^2 over t >= rms_from
         self.samples = 0
         self.peak = np.zeros(n)  # max ||e_xi|| over t >= rms_from
@@ -369,7 +373,11 @@ class ChunkScorer:
             self.sq[:, 3] += epsi * epsi
             np.maximum(self.peak, np.sqrt(e[:, 0] ** 2 + e[:, 1] ** 2 + e[:, 2] ** 2), out=self.peak)
             self.samples += 1
-        np.maximum(self.tilt, np.maximum(np.abs(s[:, 6]), np.abs(s[:, 7])), out=self.tilt)
+        tilt = np.maximum(np.abs(s[:, 6]), np.abs(s[:, 7]))
+        np.maximum(self.tilt, tilt, out=self.tilt)
+        newly_lost = (tilt > self.lost_tilt) & np.isnan(self.lost_at)
+        if newly_lost.any():
+            self.lost_at[newly_lost] = record.measurement.t  # the tick's time, as the diagnosis is stamped
         gamma = plant.gamma
         flags = np.empty((n, 5), dtype=bool)
         d = record.diagnosis
@@ -409,8 +417,9 @@ class ChunkScorer:
         gamma = np.array([e[2] for e in ev]).reshape(m, 4)
         flags = np.array([e[3] for e in ev]).reshape(m, 5)
         zeros = np.zeros((m, 4))
-        return Flight(seed, t, zeros, zeros, flags[:, 0], flags[:, 1:], zeros, zeros, gamma, {}, 0.0), \
-            np.array([e[0] for e in ev] + [self.ticks])
+        lost = None if np.isnan(self.lost_at[i]) else float(self.lost_at[i])
+        return Flight(seed, t, zeros, zeros, flags[:, 0], flags[:, 1:], zeros, zeros, gamma, {}, 0.0,
+                      lost_at=lost), np.array([e[0] for e in ev] + [self.ticks])
 
     def row(self, i: int, seed: int, period: float, tilt_deg: float) -> dict[str, Any]:
         """The results of vehicle i (RESULT_COLUMNS)."""
@@ -420,6 +429,8 @@ class ChunkScorer:
         f, ticks = self.flight(i, seed)
         sc = score_flight(f)
         healthy_alarm = f.alarms & (f.gamma == 0)
+        if sc["lost_at"] is not None:  # scored up to the loss
+            healthy_alarm = healthy_alarm & (f.t < sc["lost_at"])[:, None]
         false_alarm_s = float(np.sum(healthy_alarm.sum(axis=1) * np.diff(ticks))) * period
         rms = np.sqrt(self.sq[i] / self.samples) if self.samples else np.full(4, np.nan)
         onsets = sc["onsets"]
@@ -429,6 +440,7 @@ class ChunkScorer:
         return {
             "rms_x": float(rms[0]), "rms_y": float(rms[1]), "rms_z": float(rms[2]), "rms_psi": float(rms[3]),
             "peak_error_m": float(self.peak[i]), "max_tilt_deg": tilt, "lost": tilt > tilt_deg,
+            "lost_at_s": sc["lost_at"],
             "final_mode": "none" if self.mode is None else MODES[int(self.mode[i])],
             "rotor_given_up": int(self.given_up[i]),
             "faults": len(onsets),
@@ -438,7 +450,7 @@ class ChunkScorer:
             "isolated": len(iso), "isolate_max_s": max(iso) if iso else None,
             "false_alarms": len(sc["false_alarms"]),
             "false_alarm_first_s": min((x for _, x in sc["false_alarms"]), default=None),
-            "false_alarm_s": false_alarm_s,
+            "false_alarm_s": false_alarm_s, "wrong_rotor_alarms": len(sc["wrong_rotor"]),
             "false_detections": len(sc["false_detections"]), "dropouts": len(sc["dropouts"]),
         }
 
@@ -477,7 +489,7 @@ def fly_chunk(chunk: Chunk, progress: Callable[[int], None] | None = None) -> li
     companion = chunk.companion or scn.companion
     ccfg, src = companion_config(companion, merge(scn.companion_overrides, first.companion_overrides))
     trajectory = registry.build("trajectory", Section(ccfg, src).sub("trajectory"), 1)
-    scorer = ChunkScorer(len(chunk.flights), trajectory, chunk.rms_from, progress)
+    scorer = ChunkScorer(len(chunk.flights), trajectory, chunk.rms_from, progress, chunk.lost_tilt_deg)
     plant_overrides = _plant_overrides(chunk.flights)
     flight = fly_batch(chunk.scenario, chunk.seeds, chunk.duration, chunk.companion, first.companion_overrides,
                        plant_overrides, keep_truth=False, on_tick=scorer)
@@ -736,8 +748,9 @@ def summary(result: CampaignResult) -> str:
     fa_flights = sum(r["false_alarms"] > 0 for r in rows)
     fdet = sum(r["false_detections"] for r in rows)
     lines = [f"flights {n}, lost {lost} (tilt > {result.spec.lost_tilt_deg:g} deg)",
-             f"false alarms (A_i rising while gamma_i = 0): {fa} in total, {fa_flights} of {n} flights with any"
-             f"; alarmed {sum(r['false_alarm_s'] for r in rows):.2f} s in all; false detections (flag (40) with "
+             f"false alarms (A_i rising in fault-free time, before any loss): {fa} in total, {fa_flights} of {n} "
+             f"flights with any; healthy rotors alarmed {sum(r['false_alarm_s'] for r in rows):.2f} s in all; "
+             f"wrong-rotor alarms {sum(r['wrong_rotor_alarms'] for r in rows)}; false detections (flag (40) with "
              f"every gamma_i = 0): {fdet}"]
     faulty = [r for r in rows if r["faults"]]
     if faulty:

@@ -57,7 +57,7 @@ def test_partial_loss_from_the_diagnoser_is_accommodated_then_released():
     s.alarms[1], s.identified[1] = True, 0.25
     assert s.tick() == "accommodating"
     assert "rotor 2" in s.sup.reason and "(45)" in s.sup.reason
-    s.tick(200)
+    s.tick(600)  # (45)'s estimate is followed through the 0.1 s lag: 1.2 s is 12 time constants
     assert np.isclose(s.sup.loe[0, 1], 0.25, atol=1e-3)
     s.alarms[1] = False
     s.tick(2000)
@@ -274,3 +274,62 @@ def test_in_attack_time_the_observer_follows_the_fast_filter():
     s.tick(20)  # after attack_time (0.15 s = 75 ticks), with gamma steady: no shift
     after = s.sup.disturbance_shift(meas, est, fast, T)
     assert after is None or np.allclose(after, 0.0, atol=1e-12)
+
+
+def test_a_rise_of_the_identification_is_followed_through_the_lag():
+    """Only a fresh fast accommodation has an attack window: a rise of (45)'s estimate (no fast suspicion) moves
+    gamma through the first-order lag, dt / loe_time_constant of the step a tick, not at loe_rate."""
+    s = Script(loe_rate=50.0, loe_time_constant=0.1)
+    s.tick(5)
+    s.alarms[1], s.identified[1] = True, 0.25
+    s.tick()
+    assert np.isclose(s.sup.loe[0, 1], 0.25 * DT / 0.1)  # the lag's first step, not min(0.25, 50 DT) = 0.1
+    s.identified[1] = 0.4
+    before = s.sup.loe[0, 1]
+    s.tick()
+    assert np.isclose(s.sup.loe[0, 1], before + (0.4 - before) * DT / 0.1)
+
+
+def test_after_the_attack_time_a_rise_of_the_fast_estimate_is_followed_through_the_lag():
+    s = Script(loe_rate=50.0, loe_time_constant=0.1, attack_time=0.15)
+    s.tick(5)
+    s.suspected[2], s.fast[2] = True, 0.3
+    s.tick(10)
+    assert np.isclose(s.sup.loe[0, 2], 0.3)  # in the attack window: at once (rate-limited)
+    s.tick(80)  # past attack_time
+    s.fast[2] = 0.4
+    s.tick()
+    assert np.isclose(s.sup.loe[0, 2], 0.3 + 0.1 * DT / 0.1)
+
+
+def test_follow_with_a_time_constant_averages_the_fast_filter_since_the_raise():
+    """With follow_time_constant the observer is set to the running average (since the raise) of the fast
+    filter's delta, plus zeta M (gamma avg(F[T])): the raise's own value at the raise, and the filter's noise
+    averaged after it (an alternating +-5 rad/s^2 on roll leaves a fraction of it)."""
+    tau = 0.02
+    s = Script(loe_rate=50.0, attack_transfer="follow", follow_time_constant=tau)
+    mean = np.array([0.5, 20.0, -1.0, 0.2])
+    T = np.full((1, 4), 4.0)
+    meas = Measurement(s.t, np.array([[0.0, 0.0, 1.0]]), np.zeros((1, 3)))
+    est = StateEstimate(np.array([[0.0, 0.0, 1.0]]), np.zeros((1, 3)), np.full((1, 3), 0.1), np.zeros((1, 3)),
+                        np.zeros((1, 3)), np.full((1, 3), 2.0))
+    quiet = FaultEstimate(mean[None], np.zeros((1, 4)), np.zeros((1, 4)), np.zeros(1), np.zeros((1, 4), dtype=bool))
+    for _ in range(500):
+        s.tick()
+        assert s.sup.disturbance_shift(meas, est, quiet, T) is None
+    s.suspected[3], s.fast[3] = True, 0.4
+    zeta = zeta_diagonal(P, np.zeros((1, 3)))
+    rolls = []
+    for k in range(60):
+        noise = np.array([[0.0, 5.0 if k % 2 else -5.0, 0.0, 0.0]])
+        fast = FaultEstimate(mean[None] + noise, np.zeros((1, 4)), np.array([[0, 0, 0, 0.4]]), np.zeros(1),
+                             np.array([[False, False, False, True]]))
+        s.tick()
+        shift = s.sup.disturbance_shift(meas, est, fast, T)
+        model = zeta * ((s.sup.loe * T) @ mixer_matrix(P).T)  # F[T] = T: thrust steady for long
+        if k == 0:  # the raise: its own value
+            np.testing.assert_allclose(shift[0, 3:6], (mean + noise[0] + model[0])[1:] - 2.0, atol=1e-6)
+        rolls.append(shift[0, 3] + 2.0 - model[0, 1])
+    late = np.array(rolls[30:])
+    assert abs(late.mean() - mean[1]) < 0.5  # the mean is kept ...
+    assert np.abs(late - mean[1]).max() < 0.5 * 5.0  # ... and the +-5 noise averaged (raw: 5)

@@ -9,10 +9,12 @@ Every tick, per vehicle, between the diagnoser and the controllers (:meth:`Super
    - otherwise the Ch. 3 diagnoser's identification (45), where its alarm A_i is up (small faults the fast
      estimator does not see; and ``loe_source = "identification"``, the thesis's FAC, uses only this).
    A rotor newly accommodated on the fast estimate follows every rise of its target at ``loe_rate`` per second
-   for ``attack_time`` (the fast estimate converges from below); otherwise gamma follows the target through a
-   first-order lag (``loe_time_constant``), still rate-limited. With ``attack_transfer = "follow"`` (not the
-   default) the observer's disturbance estimates follow the fast estimator's filter every tick for the same
-   ``attack_time`` (:meth:`Supervisor.disturbance_shift`, docs/tuning/sweep.md).
+   for ``attack_time`` (the fast estimate converges from below); otherwise (a rise of (45), or of the fast
+   estimate after attack_time) gamma follows the target through a first-order lag (``loe_time_constant``),
+   still rate-limited. With ``attack_transfer = "follow"`` (the default companion's) the observer's disturbance
+   estimates follow the fast estimator's filter every tick for the same ``attack_time``, through a running
+   average since the raise of ``follow_time_constant`` (:meth:`Supervisor.disturbance_shift`,
+   docs/tuning/sweep.md).
 2. Rotor failure. A rotor whose target reaches ``failure_loe`` is given up (mode rotor_failure): Algorithm 3
    on (11b)'s moments (qfc.controllers.rotor_failure.algorithm3), the three-rotor allocation (qfc.allocation),
    (66)-(67) with the measured psi (the reference's ``yaw_free``), and the observer fed with the thrusts the
@@ -77,7 +79,9 @@ class SupervisorSettings:
     loe_rate: float = 50.0  # 1/s, its largest rate of change
     attack_time: float = 0.15  # s after the onset during which gamma follows every rise of its target at once
     attack_transfer: str = "edge"  # observer's disturbance in attack_time: "edge": set once, at the raise;
-    # "follow": set every tick from the fast filter (docs/tuning/sweep.md: mixed, not the default)
+    # "follow": set every tick from the fast filter (docs/tuning/sweep.md; the default companion's)
+    follow_time_constant: float = 0.0  # s, "follow": time constant of the running average of the fast filter's
+    # values since the raise (0: each tick's value as it is)
     release_time: float = 1.0  # s the Ch. 3 alarm must stay down before a given-up rotor is taken back
     handover_time: float = 0.1  # s after a rotor is given up or taken back during which ...
     handover_rate: float = 300.0  # N/s ... every thrust command moves at most this fast
@@ -101,6 +105,7 @@ class SupervisorSettings:
             s.number("loe_rate", d.loe_rate, lo=0.0, lo_open=True),
             s.number("attack_time", d.attack_time, lo=0.0),
             s.string("attack_transfer", d.attack_transfer, choices=ATTACK_TRANSFERS),
+            s.number("follow_time_constant", d.follow_time_constant, lo=0.0),
             s.number("release_time", d.release_time, lo=0.0),
             s.number("handover_time", d.handover_time, lo=0.0),
             s.number("handover_rate", d.handover_rate, lo=0.0, lo_open=True),
@@ -156,6 +161,11 @@ class Supervisor:
         # response, channel c, to an acceleration T_i), in error coordinates (q, q' errors, delta estimate).
         self._shadow_K = kalman_gains(dt, np.asarray(DEFAULT_MEASUREMENT_SIGMA), np.asarray(DEFAULT_JERK_SIGMA))[0]
         self._shadow = np.zeros((3, n_vehicles, 4, 4))
+        # "follow" with follow_time_constant: running averages since the raise of the fast filter's delta and of
+        # F_c[T_i]; _follow_started: the vehicle's averages hold this attack window's values.
+        self._follow_delta = np.zeros((n_vehicles, 4))
+        self._follow_shadow = np.zeros((n_vehicles, 4, 4))
+        self._follow_started = np.zeros(n_vehicles, dtype=bool)
         self._lock = threading.Lock()
         self._land_requests: list[str] = []  # from other threads (the GCS view); read on the next tick
         self.last: SupervisorDecision | None = None
@@ -248,12 +258,11 @@ class Supervisor:
         # low: for attack_time the accommodated gamma follows every rise at once (rate-limited); falls, (45)'s
         # estimates (which can spike when an alarm rises: a FAC flight of fac_table8 was lost), and everything
         # after, through the lag.
-        # (Where _attack_since is inf, t - inf < attack_time holds: every rise not on a fresh fast estimate, (45)'s
-        # included, is followed at once, not through the lag as said above. Left as it is by the "follow" change,
-        # whose attack window (_attacking) needs a finite start; Table 8 and the sweep were measured with it.)
-        attack = (t - self._attack_since < s.attack_time) & (step > 0)
-        self._attacking = (np.isfinite(self._attack_since) & (t - self._attack_since < s.attack_time) & (source == 2)
-                           & (flying & airborne & (self.failed == 0))[:, None])
+        # A rotor with no fresh fast accommodation has no attack window (_attack_since inf: t - inf would pass
+        # the test below for ever, and every rise of (45) would be followed at once).
+        in_attack = np.isfinite(self._attack_since) & (t - self._attack_since < s.attack_time)
+        attack = in_attack & (step > 0)
+        self._attacking = in_attack & (source == 2) & (flying & airborne & (self.failed == 0))[:, None]
         if s.loe_time_constant > 0:
             step = np.where(attack, step, step * min(1.0, dt / s.loe_time_constant))
         step = np.clip(step, -s.loe_rate * dt, s.loe_rate * dt)
@@ -334,13 +343,17 @@ class Supervisor:
         config that changes the estimator's sigmas misaligns it, and so do periods other than the nominal one: the
         shadow steps once per tick with the nominal gains). With delta = F[d - zeta M (gamma_true T)] (38)
         this is F[d + zeta M ((gamma - gamma_true) T)]: the disturbance left with the accommodated gamma, as the
-        fast filter sees it; gamma itself enters without the filter's lag.
+        fast filter sees it; gamma itself enters without the filter's lag. With ``follow_time_constant`` > 0,
+        delta and F[T] are running averages since the raise (:meth:`_average_follow`): each tick's value swings
+        3-4 rad/s^2 with the filter's noise, and the window's last one is held after it (rotor 3, 30 %, fac_sweep
+        seed 5: +7 rad/s^2 held where the window's values averaged +2.5; 0.44 m).
         ``thrust``: the healthy-rotor expectation.
         """
         if self.s.attack_transfer == "follow":
             _shadow_step(np.ascontiguousarray(thrust, dtype=float), self._shadow_K, self.dt, self._shadow[0],
                          self._shadow[1], self._shadow[2])
         if self._idle and self._shift_clear:
+            self._follow_started[:] = False
             return None  # nothing accommodated, suspected or switched, now or at the last transfer
         d_gamma = self.loe - self._shift_loe
         self._shift_loe = self.loe.copy()
@@ -354,6 +367,7 @@ class Supervisor:
             if self.s.attack_transfer == "follow":
                 holding = self._attacking.any(axis=1) & ~switched
                 edges = edges & ~holding
+                self._average_follow(fast, holding)
         self._shift_clear = not self._shift_loe.any() and not self._shift_suspected.any()
         if not d_gamma.any() and not edges.any() and not holding.any():
             return None
@@ -375,13 +389,37 @@ class Supervisor:
                 value = fast.unexplained[rows] + zeta * ((self.loe[rows] * thrust[rows]) @ self._MT)
             elif residual == "follow":
                 zeta = zeta_diagonal(self.p, meas.eta1[rows])
-                filtered = np.einsum("vci,ci,vi->vc", self._shadow[2][rows], self._M, self.loe[rows])
-                value = fast.unexplained[rows] + zeta * filtered
+                if self.s.follow_time_constant > 0:
+                    delta, response = self._follow_delta[rows], self._follow_shadow[rows]
+                else:
+                    delta, response = fast.unexplained[rows], self._shadow[2][rows]
+                filtered = np.einsum("vci,ci,vi->vc", response, self._M, self.loe[rows])
+                value = delta + zeta * filtered
             else:
                 value = fast.unexplained[rows] - fast.change[rows]
             shift[rows, 2] = value[:, 0] - est.xi3[rows, 2]
             shift[rows, 3:6] = value[:, 1:] - est.eta3[rows]
         return shift
+
+    def _average_follow(self, fast: FaultEstimate, holding: np.ndarray) -> None:
+        """The running averages of "follow" (``follow_time_constant`` > 0): the fast filter's delta and F[T],
+        each started at the raise from that tick's value and then averaged with weight dt / follow_time_constant.
+        Both pass through the same average, so delta + zeta M (gamma avg(F[T])) stays the disturbance left with
+        the accommodated gamma, avg(F[d + zeta M ((gamma - gamma_true) T)]) to first order in gamma - gamma_true:
+        the filter's noise is averaged instead of one sample of it passing to the attitude law each tick and the
+        window's last one being held (docs/tuning/sweep.md)."""
+        if self.s.follow_time_constant <= 0:
+            return
+        start = holding & ~self._follow_started
+        going = holding & self._follow_started
+        if start.any():
+            self._follow_delta[start] = fast.unexplained[start]
+            self._follow_shadow[start] = self._shadow[2][start]
+        if going.any():
+            a = min(1.0, self.dt / self.s.follow_time_constant)
+            self._follow_delta[going] += a * (fast.unexplained[going] - self._follow_delta[going])
+            self._follow_shadow[going] += a * (self._shadow[2][going] - self._follow_shadow[going])
+        self._follow_started = holding.copy()
 
     def constrain(self, torque: np.ndarray) -> np.ndarray:
         """Algorithm 3 for the vehicles with a failed rotor."""

@@ -14,10 +14,16 @@ from qfc.trajectory import Trajectory
 AXES = ("x", "y", "z", "xi", "psi")
 
 
-def tracking_errors(truth: dict[str, np.ndarray], trajectory: Trajectory) -> dict[str, np.ndarray]:
-    """Per-sample errors e_x, e_y, e_z, ||e_xi|| and e_psi (wrapped to (-pi, pi]) against the reference."""
-    t = truth["t"]
-    ref = np.array([np.concatenate([r[0], [r[3]]]) for r in (trajectory.point(ti) for ti in t)])
+def reference_samples(trajectory: Trajectory, t: np.ndarray) -> np.ndarray:
+    """(n, 4): the reference x_d, y_d, z_d, psi_d at the times ``t`` (the same for every vehicle of a batch)."""
+    return np.array([np.concatenate([r[0], [r[3]]]) for r in (trajectory.point(ti) for ti in t)])
+
+
+def tracking_errors(truth: dict[str, np.ndarray], trajectory: Trajectory,
+                    reference: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Per-sample errors e_x, e_y, e_z, ||e_xi|| and e_psi (wrapped to (-pi, pi]) against the reference
+    (``reference``: :func:`reference_samples` at truth["t"], where the caller has it already)."""
+    ref = reference_samples(trajectory, truth["t"]) if reference is None else reference
     ex, ey, ez = truth["x"] - ref[:, 0], truth["y"] - ref[:, 1], truth["z"] - ref[:, 2]
     epsi = np.angle(np.exp(1j * (truth["psi"] - ref[:, 3])))
     return {"x": ex, "y": ey, "z": ez, "xi": np.sqrt(ex**2 + ey**2 + ez**2), "psi": epsi}

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from qfc.config import CONFIG_DIR, ConfigError, Section, load_toml, merge, resolve
-from qfc.metrics import AXES, rms_index, tracking_errors
+from qfc.metrics import AXES, reference_samples, rms_index, tracking_errors
 from qfc.studies.figures import pyplot, save_figure
 
 DEFAULT_SPEC = "helix47"
@@ -172,7 +172,7 @@ def fly_trial(args: tuple) -> Trial:
     plant = plant_overrides(scenario, profile, draw, entry.plant)
     truth, stack = simulate(scenario, entry.overrides, plant or None, duration=duration, seed=seed,
                             companion=entry.companion)
-    return _trial(truth, stack.trajectory, _reference(truth["t"], stack.trajectory), window,
+    return _trial(truth, stack.trajectory, reference_samples(stack.trajectory, truth["t"]), window,
                   stack.saturated_ticks, stack.nonfinite_outputs, draw, seed, _floor(scenario, plant))
 
 
@@ -188,7 +188,7 @@ def fly_trials(args: tuple) -> list[Trial]:
     floor = _floor(scenario, plant)
     trajectory = flight.stack.trajectory  # every vehicle flies the same reference
     t = flight.truth["t"][:, 0]
-    reference = _reference(t, trajectory)
+    reference = reference_samples(trajectory, t)
     per_vehicle = len(flight.stacks) > 1  # a lossy link: one one-vehicle stack per vehicle
     trials = []
     for i, seed in enumerate(flight.seeds):
@@ -199,16 +199,11 @@ def fly_trials(args: tuple) -> list[Trial]:
     return trials
 
 
-def _reference(t: np.ndarray, trajectory: Any) -> np.ndarray:
-    """(n, 4): x_d, y_d, z_d, psi_d at the times ``t``."""
-    return np.array([np.concatenate([r[0], [r[3]]]) for r in (trajectory.point(ti) for ti in t)])
-
-
 def _trial(truth: dict[str, np.ndarray], trajectory: Any, reference: np.ndarray, window: float, saturated: int,
            nonfinite: int, draw: int | None, seed: int, floor: float) -> Trial:
     """One flight's :class:`Trial` from its truth log: the RMS index (21) per axis and the logged series."""
     t = truth["t"]
-    errors = tracking_errors(truth, trajectory)
+    errors = tracking_errors(truth, trajectory, reference)
     index = {axis: rms_index(t, errors[axis], window) for axis in AXES}
     return Trial(t, index, np.column_stack([truth["x"], truth["y"], truth["z"]]), reference, truth["psi"],
                  np.column_stack([truth["phi"], truth["theta"]]),

@@ -7,7 +7,14 @@
   e_x, e_y, e_z and e_psi, and each one's ratio to the baseline's, next to the thesis's hardware ratios.
 - ``--sweep`` (``fac_sweep``: the same helix, one rotor's LOE from 30 s): for each rotor and size, the peak
   position error ||e_xi|| after the onset (worst seed) and the peak roll/pitch of the baseline and of the
-  product, and how many flights were lost (tipped past 60 deg).
+  product, how many flights were lost (tipped past 60 deg) and the product's reaction (onset to the first
+  accommodation, worst seed).
+- ``--vehicles 1-5`` (issue 11): every flight on each drawn vehicle (sitl/vehicle.py, docs/realism.md; the same
+  seeds on every vehicle), on the plant ``--profile`` if given (else the scenario's, where a draw gets the default
+  ``[vehicle_spread]``); Table 8 then per vehicle and over all of them.
+The flights fly on the batch engine (qfc.studies.flights.fly_many_batched: the seeds of one case as one batch
+flight), or one by one in-process with ``--single`` (the same flights to the last bits of the vectorized
+kernels: docs/tuning/sweep.md).
 PNG figures in the style of Figs 21-25 (positions, yaw, identification of gamma_1 and gamma_3, thrusts).
 """
 
@@ -19,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from qfc.metrics import rms_index
-from qfc.studies.flights import FlightRecord, FlightSpec, fly_many, lost
+from qfc.studies.flights import FlightRecord, FlightSpec, fly_many, fly_many_batched, lost
 
 TABLE8_COMPANIONS = ("baseline", "fac", "default")
 THESIS_TABLE8 = {"FAC": (0.0683, 0.0750, 0.0754, 0.7092), "CTC": (0.1158, 0.1323, 0.1695, 1.3391)}
@@ -27,6 +34,7 @@ THESIS_RATIOS = tuple(f / c for f, c in zip(THESIS_TABLE8["FAC"], THESIS_TABLE8[
 AXES = ("x", "y", "z", "psi")
 SWEEP_LOE = (0.1, 0.2, 0.3, 0.4, 0.5)
 SWEEP_COMPANIONS = ("baseline", "default")
+SWEEP_BAR_M = 0.3  # issue 9: peak ||e_xi|| after the onset, every flight
 
 
 def mean_index(records: list[FlightRecord], axis: str, t0: float = 5.0, window: float = 2.0) -> float:
@@ -37,22 +45,38 @@ def mean_index(records: list[FlightRecord], axis: str, t0: float = 5.0, window: 
     return float(curve[t >= t0].mean())
 
 
+def fly(specs: list[FlightSpec], jobs: int, single: bool = False) -> list[FlightRecord]:
+    """``specs`` flown on the batch engine, or one by one in-process (``single``)."""
+    return fly_many(specs, jobs) if single else fly_many_batched(specs, jobs)
+
+
+def vehicle_overrides(scenario: str, profile: str | None, draw: int | None) -> dict:
+    """The plant overrides of one flight on drawn vehicle ``draw`` (None: the scenario's vehicle) and plant
+    ``profile`` (None: the scenario's), as ``qfc report compare`` makes them."""
+    from qfc.studies.compare import plant_overrides
+
+    return plant_overrides(scenario, profile, draw)
+
+
 def table8(seeds: list[int], jobs: int, companions: tuple[str, ...] = TABLE8_COMPANIONS,
-           duration: float | None = None) -> dict[str, list[FlightRecord]]:
-    specs = [FlightSpec("fac_table8", s, companion=c, duration=duration, label=c) for c in companions for s in seeds]
-    flown = fly_many(specs, jobs)
+           duration: float | None = None, single: bool = False, draw: int | None = None,
+           profile: str | None = None) -> dict[str, list[FlightRecord]]:
+    plant = vehicle_overrides("fac_table8", profile, draw)
+    specs = [FlightSpec("fac_table8", s, companion=c, duration=duration, plant_overrides=plant, label=c)
+             for c in companions for s in seeds]
+    flown = fly(specs, jobs, single)
     return {c: [r for r in flown if r.spec.companion == c] for c in companions}
 
 
-def format_table8(results: dict[str, list[FlightRecord]]) -> str:
-    """Mean RMS index per companion over all seeds, and the ratios to the baseline over the seeds where no
+def format_table8(results: dict[str, list[FlightRecord]], title: str = "Table 8: fac_table8") -> str:
+    """Mean RMS index per companion over all flights, and the ratios to the baseline over the flights where no
     companion lost the vehicle (a lost flight's RMS says only that it was lost)."""
     seeds = [r.spec.seed for r in results["baseline"]]
     kept = [i for i in range(len(seeds)) if not any(lost(recs[i], 5.0) for recs in results.values())]
     paired = {c: [recs[i] for i in kept] for c, recs in results.items()}
     base = {a: mean_index(paired["baseline"], a) for a in AXES} if kept else None
-    lines = [f"Table 8: fac_table8, {len(seeds)} seeds ({seeds[0]}..{seeds[-1]}), mean RMS index (21) from 5 s "
-             f"(m; psi rad), averaged over seeds (20); ratios over the {len(kept)} seeds no companion lost "
+    lines = [f"{title}, {len(seeds)} flights (seeds {', '.join(map(str, seeds))}), mean RMS index (21) from 5 s "
+             f"(m; psi rad), averaged over flights (20); ratios over the {len(kept)} flights no companion lost "
              f"({', '.join(str(seeds[i]) for i in kept) or 'none'})",
              f"{'companion':<12}" + "".join(f"{a:>10}" for a in AXES) + "".join(f"{a + '/base':>10}" for a in AXES)
              + f"{'lost':>6}"]
@@ -74,15 +98,18 @@ def format_table8(results: dict[str, list[FlightRecord]]) -> str:
 
 def sweep(seeds: list[int], jobs: int, rotors: tuple[int, ...] = (1, 2, 3, 4), sizes: tuple[float, ...] = SWEEP_LOE,
           companions: tuple[str, ...] = SWEEP_COMPANIONS, onset: float = 30.0,
-          duration: float | None = None) -> dict[tuple[str, int, float], list[FlightRecord]]:
+          duration: float | None = None, single: bool = False, draw: int | None = None,
+          profile: str | None = None) -> dict[tuple[str, int, float], list[FlightRecord]]:
+    base = vehicle_overrides("fac_sweep", profile, draw)
     specs = []
     for c in companions:
         for r in rotors:
             for g in sizes:
                 for s in seeds:
+                    plant = {**base, "faults": [{"rotor": r, "loe": g, "at": onset}]}
                     specs.append(FlightSpec("fac_sweep", s, companion=c, duration=duration, label=f"{c} r{r} {g:g}",
-                                            plant_overrides={"faults": [{"rotor": r, "loe": g, "at": onset}]}))
-    flown = fly_many(specs, jobs)
+                                            plant_overrides=plant))
+    flown = fly(specs, jobs, single)
     out: dict[tuple[str, int, float], list[FlightRecord]] = {}
     for spec, rec in zip(specs, flown, strict=True):
         fault = spec.plant_overrides["faults"][0]
@@ -100,22 +127,40 @@ def peak_after(records: list[FlightRecord], onset: float) -> tuple[float, float,
     return max(peaks), max(tilts), sum(lost(r, onset) for r in records)
 
 
-def format_sweep(results: dict[tuple[str, int, float], list[FlightRecord]], onset: float = 30.0) -> str:
+def reaction(records: list[FlightRecord], onset: float) -> float:
+    """Worst seed's delay from ``onset`` to the first accommodated gamma (s; inf: never accommodated)."""
+    delays = []
+    for r in records:
+        acted = np.flatnonzero((r.t >= onset) & (r.loe.max(axis=1) > 0))
+        delays.append(float(r.t[acted[0]] - onset) if acted.size else np.inf)
+    return max(delays)
+
+
+def format_sweep(results: dict[tuple[str, int, float], list[FlightRecord]], onset: float = 30.0,
+                 bar: float = SWEEP_BAR_M) -> str:
     companions = sorted({k[0] for k in results}, key=lambda c: SWEEP_COMPANIONS.index(c)
                         if c in SWEEP_COMPANIONS else 9)
     n = len(next(iter(results.values())))
     lines = [f"Severity sweep: fac_sweep, one rotor's LOE from {onset:g} s, {n} seeds each; peak ||e_xi|| after the "
-             "onset (worst seed, m), peak roll/pitch (deg), flights lost (tipped past 60 deg)",
-             f"{'rotor':>5}{'LOE':>6}" + "".join(f"{c + ' peak':>16}{'tilt':>7}{'lost':>6}" for c in companions)]
+             "onset (worst seed, m; * above the bar), peak roll/pitch (deg), flights lost (tipped past 60 deg); "
+             "react: onset to the first accommodation (worst seed, s)",
+             f"{'rotor':>5}{'LOE':>6}" + "".join(f"{c + ' peak':>16}{'tilt':>7}{'lost':>6}" for c in companions)
+             + f"{'react':>8}  per seed ({companions[-1]})"]
     worst = {c: 0.0 for c in companions}
+    over = {c: 0 for c in companions}
     for rotor, size in sorted({(k[1], k[2]) for k in results}):
         row = f"{rotor:>5}{size:>6.0%}"
         for c in companions:
             peak, tilt, n_lost = peak_after(results[(c, rotor, size)], onset)
             worst[c] = max(worst[c], peak if not n_lost else np.inf)
-            row += f"{peak:>16.3f}{tilt:>7.1f}{n_lost:>6}"
+            over[c] += bool(n_lost) or peak > bar
+            row += f"{peak:>15.3f}{'*' if peak > bar else ' '}{tilt:>7.1f}{n_lost:>6}"
+        last = results[(companions[-1], rotor, size)]
+        row += f"{reaction(last, onset):>8.3f}  " + " ".join(f"{peak_after([r], onset)[0]:.3f}" for r in last)
         lines.append(row)
     lines.append("worst peak (inf: a flight lost): " + ", ".join(f"{c} {w:.3f} m" for c, w in worst.items()))
+    lines.append(f"cases above {bar:g} m or with a flight lost: "
+                 + ", ".join(f"{c} {k} of {len(results) // len(companions)}" for c, k in over.items()))
     return "\n".join(lines)
 
 
@@ -175,21 +220,42 @@ def save_table8_figures(results: dict[str, list[FlightRecord]], folder: Path) ->
 def run_report_fac(args) -> int:
     seeds = list(range(args.seed0, args.seed0 + args.seeds))
     jobs = max(1, args.jobs)
+    draws: list[int | None] = list(args.vehicles) if args.vehicles else [None]
     if not args.sweep_only:
-        results = table8(seeds, jobs, duration=args.duration)
-        print()
-        print(format_table8(results))
-        print(events_text({c: recs[0] for c, recs in results.items()}))
+        per_vehicle = {}
+        for draw in draws:
+            results = table8(seeds, jobs, duration=args.duration, single=args.single, draw=draw, profile=args.profile)
+            per_vehicle[draw] = results
+            print()
+            print(format_table8(results, _title("Table 8: fac_table8", draw, args.profile)))
+            print(events_text({c: recs[0] for c, recs in results.items()}))
+        if len(draws) > 1:
+            pooled = {c: [r for res in per_vehicle.values() for r in res[c]] for c in TABLE8_COMPANIONS}
+            print()
+            print(format_table8(pooled, _title(f"Table 8 over vehicles {_draw_list(draws)}", None, args.profile)))
         if not args.no_plots:
             folder = args.out or Path("runs") / f"fac-{time.strftime('%Y%m%d-%H%M%S')}"
-            print("figures: " + ", ".join(str(p) for p in save_table8_figures(results, folder)))
+            print("figures: " + ", ".join(str(p) for p in save_table8_figures(per_vehicle[draws[0]], folder)))
     if args.sweep or args.sweep_only:
         rotors = tuple(args.rotors)
         sizes = tuple(args.loe) if args.loe else SWEEP_LOE
-        res = sweep(seeds, jobs, rotors, sizes)
-        print()
-        print(format_sweep(res))
+        for draw in draws:
+            res = sweep(seeds, jobs, rotors, sizes, single=args.single, draw=draw, profile=args.profile)
+            print()
+            if draw is not None or args.profile:
+                print(_title("vehicle", draw, args.profile))
+            print(format_sweep(res))
     return 0
+
+
+def _title(head: str, draw: int | None, profile: str | None) -> str:
+    parts = [head] + ([f"drawn vehicle {draw}"] if draw is not None else []) + ([f"profile {profile}"] if profile
+                                                                              else [])
+    return ", ".join(parts)
+
+
+def _draw_list(draws: list[int | None]) -> str:
+    return ", ".join(str(d) for d in draws)
 
 
 def events_text(first: dict[str, FlightRecord]) -> str:
@@ -219,3 +285,15 @@ def add_fac_parser(sub) -> None:
     q.add_argument("--loe", type=float, nargs="+", help="LOE sizes of the sweep (default 0.1 0.2 0.3 0.4 0.5)")
     q.add_argument("--out", type=Path, help="folder for the PNG figures (default runs/fac-<time>)")
     q.add_argument("--no-plots", action="store_true", help="print the tables only")
+    q.add_argument("--single", action="store_true",
+                   help="fly each flight in-process on its own (qfc.sim.simulate) instead of on the batch engine")
+    q.add_argument("--vehicles", type=_draws,
+                   help="drawn vehicles to fly every case on, e.g. 1-5 or 1,3 (docs/realism.md; default: the "
+                        "scenario's vehicle)")
+    q.add_argument("--profile", help="plant profile instead of the scenario's (configs/sitl/NAME.toml, e.g. lab)")
+
+
+def _draws(text: str) -> list[int]:
+    from qfc.studies.compare import parse_draws
+
+    return parse_draws(text)

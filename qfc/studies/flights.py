@@ -3,11 +3,15 @@
 A flight runs in-process through qfc.sim.simulate (the pose still crosses the wire codec; the companion never
 sees the truth). Per tick it keeps what the companion decided (mode, the rotor given up, the accommodated
 gamma, the constraint margins, the fast estimator's suspicion) and the thrusts it commanded; the plant's truth
-log is kept for scoring only. :func:`fly_many` spreads flights over processes.
+log is kept for scoring only. :func:`fly_many` spreads flights over processes; :func:`fly_many_batched` flies
+the flights that differ only in their seed as one batch flight (qfc.studies.batch.fly_batch: N vehicles in one
+process, the codec's quantization kept, the messages not packed), much faster and the same flights to the last
+bits of the vectorized kernels (docs/tuning/sweep.md: the severity sweep's table reproduced to the millimetre).
 """
 
 from __future__ import annotations
 
+import json
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -15,7 +19,9 @@ from typing import Any
 
 import numpy as np
 
-from qfc.metrics import tracking_errors
+from qfc.metrics import reference_samples, tracking_errors
+
+BATCH_SIZE = 5  # vehicles per batch flight at most (a batch flight's rows depend on its size to the last bits)
 
 
 @dataclass(frozen=True)
@@ -111,3 +117,86 @@ def lost(record: FlightRecord, after: float = 0.0, tilt_deg: float = 60.0) -> bo
     m = record.truth["t"] >= after
     tilt = np.rad2deg(np.maximum(np.abs(record.truth["phi"][m]), np.abs(record.truth["theta"][m])))
     return bool(tilt.size and tilt.max() > tilt_deg)
+
+
+def fly_many_batched(specs: list[FlightSpec], jobs: int = 1, progress: bool = True,
+                     batch: int = BATCH_SIZE) -> list[FlightRecord]:
+    """Fly ``specs`` on the batch engine, in order: the specs that differ only in their seed (and label) in batch
+    flights of at most ``batch`` vehicles, spread over ``jobs`` processes. A batch flight of one vehicle is the
+    in-process flight (:func:`fly`) bit for bit; more vehicles give the same flights to the last bits of the
+    vectorized kernels."""
+    groups: dict[str, list[int]] = {}
+    for i, spec in enumerate(specs):
+        key = json.dumps([spec.scenario, spec.companion, spec.companion_overrides, spec.plant_overrides,
+                          spec.duration], sort_keys=True, default=str)
+        groups.setdefault(key, []).append(i)
+    chunks = [idx[k:k + batch] for idx in groups.values() for k in range(0, len(idx), batch)]
+    out: list[FlightRecord | None] = [None] * len(specs)
+
+    def collect(chunk: list[int], records: list[FlightRecord]) -> None:
+        for i, r in zip(chunk, records, strict=True):
+            out[i] = r
+        if progress:
+            first = records[0]
+            print(f"  {first.spec.scenario} {first.label}: seeds {[r.spec.seed for r in records]} in one batch "
+                  f"flight, {first.wall:.1f} s wall", flush=True)
+
+    if jobs <= 1:
+        for chunk in chunks:
+            collect(chunk, fly_batched([specs[i] for i in chunk]))
+    else:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            for chunk, records in zip(chunks, pool.map(fly_batched, [[specs[i] for i in c] for c in chunks]),
+                                      strict=True):
+                collect(chunk, records)
+    return [r for r in out if r is not None]
+
+
+def fly_batched(specs: list[FlightSpec]) -> list[FlightRecord]:
+    """Fly ``specs`` (the same flight but for the seed) as one batch flight; one record per spec, as :func:`fly`
+    records it (``wall``: the batch flight's)."""
+    from qfc.studies.batch import fly_batch
+
+    first = specs[0]
+    n = len(specs)
+    rows: list[tuple] = []
+
+    def tap(record, plant) -> None:
+        d, diag, fast = record.decision, record.diagnosis, record.fault_estimate
+        zeros, nans = np.zeros((n, 4)), np.full((n, 3), np.nan)
+        rows.append((np.full(n, record.measurement.t),
+                     np.zeros(n, dtype=int) if d is None else d.mode.copy(),
+                     np.zeros(n, dtype=int) if d is None else d.failed_rotor.copy(),
+                     zeros if d is None else d.loe.copy(), nans if d is None else d.margins.copy(),
+                     record.estimate.eta2[:, 2].copy(), record.rotors.thrust.copy(),
+                     record.reference.position.copy(),
+                     zeros if diag is None else diag.loe_estimate.copy(),
+                     zeros if fast is None else fast.loe.copy(),
+                     np.concatenate([record.estimate.xi3, record.estimate.eta3], axis=1)))
+
+    flight = fly_batch(first.scenario, [s.seed for s in specs], first.duration, first.companion,
+                       first.companion_overrides, first.plant_overrides, keep_truth=True, on_tick=tap)
+    k = min(len(rows), flight.steps)
+    columns = [np.stack(c) for c in zip(*rows[:k], strict=True)]  # each (K, N, ...)
+    truth0 = flight.vehicle(0)
+    t = truth0["t"][:k]
+    trajectory = flight.stack.trajectory
+    reference = reference_samples(trajectory, t)
+    out = []
+    for i, spec in enumerate(specs):
+        truth = {name: column[:k] for name, column in flight.vehicle(i).items()}
+        out.append(FlightRecord(spec, columns[0][:, i], columns[1][:, i], columns[2][:, i], columns[3][:, i],
+                                columns[4][:, i], columns[5][:, i], columns[6][:, i], truth,
+                                tracking_errors(truth, trajectory, reference), columns[7][:, i], columns[8][:, i],
+                                columns[9][:, i], columns[10][:, i], _events_of(flight, i), flight.stack.p.T_max,
+                                flight.wall_s))
+    return out
+
+
+def _events_of(flight, i: int) -> list[tuple[float, int, str, str]]:
+    """Vehicle i's supervisor transitions, numbered vehicle 0 as in a single flight."""
+    if len(flight.stacks) > 1:  # one one-vehicle stack per vehicle (a lossy link)
+        sup = flight.stacks[i].supervisor
+        return [] if sup is None else list(sup.events)
+    sup = flight.stack.supervisor
+    return [] if sup is None else [(t, 0, mode, reason) for t, v, mode, reason in sup.events if v == i]

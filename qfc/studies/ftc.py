@@ -5,7 +5,9 @@ d_theta of (75), for which (69a) fails; with the constraint monitors the supervi
 (``auto_land = false``, the row "no auto-land") the thesis loses control near 66.3 s. Case 3 (``ftc_case3``):
 the landing starts at the failure. For rotors 2, 3, 4 the fault moves to that rotor and the attitude
 disturbances are mirrored onto it (``sinusoid_mirror``, sitl/disturbances.py), so that the same constraint
-holds for it. The ``_realistic`` twins fly the realistic profile.
+holds for it. The ``_realistic`` twins fly the realistic profile. The flights fly on the batch engine (the
+seeds of a case as one batch flight: qfc.studies.flights.fly_many_batched), or one by one in-process with
+``--single``.
 
 Per flight: the outcome (tracked to the end / landed / landing (not down by the end) / lost: tipped past
 60 deg, on the floor without a landing, or onto the floor faster than 1 m/s or tilted past 45 deg), failure ->
@@ -23,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qfc.studies.flights import FlightRecord, FlightSpec, fly_many
+from qfc.studies.flights import FlightRecord, FlightSpec, fly_many, fly_many_batched
 from qfc.supervisor.modes import ROTOR_FAILURE
 
 CASES = {1: "ftc_case1", 2: "ftc_case2", 3: "ftc_case3"}
@@ -212,7 +214,7 @@ def run_report_ftc(args) -> int:
                     if case == 2 and not args.skip_no_landing:
                         specs.append(spec_for(case, rotor, seed, realistic, auto_land=False, duration=args.duration,
                                               vehicle=args.vehicle))
-    flown = fly_many(specs, max(1, args.jobs))
+    flown = (fly_many if args.single else fly_many_batched)(specs, max(1, args.jobs))
     outcomes = [score(r, r.spec.scenario, r.spec.plant_overrides["faults"][0]["rotor"]) for r in flown]
     print()
     print(format_outcomes(outcomes))
@@ -249,5 +251,7 @@ def add_ftc_parser(sub) -> None:
     q.add_argument("--skip-no-landing", action="store_true", help="leave out Case 2 without automatic landing")
     q.add_argument("--out", type=Path, help="folder for the PNG figures (default runs/ftc-<time>)")
     q.add_argument("--no-plots", action="store_true", help="print the tables only")
+    q.add_argument("--single", action="store_true", help="fly each flight in-process on its own (qfc.sim.simulate) "
+                   "instead of on the batch engine (the seeds of a case as one batch flight)")
 
 

@@ -289,13 +289,17 @@ def _fit_hypotheses(zeta, M, thrust, change, W, pair_margin, pairs, best, stat, 
     scores gamma . b_H - pair_margin; a hypothesis is admissible only with every gamma > 0. The best is the
     first of the highest statistic (0 with statistic 0 where none is admissible)."""
     n_singles = 4
+    S = np.empty((4, 4))  # per-vehicle scratch, allocated once per call (not once per vehicle)
+    b = np.empty(4)
+    G = np.empty((4, 4))
     for v in range(zeta.shape[0]):
-        S = np.empty((4, 4))
         for c in range(4):
             for i in range(4):
                 S[c, i] = zeta[v, c] * M[c, i] * thrust[v, i]
-        b = np.zeros(4)
-        G = np.zeros((4, 4))
+        for i in range(4):
+            b[i] = 0.0
+            for j in range(4):
+                G[i, j] = 0.0
         for c in range(4):
             for i in range(4):
                 b[i] -= W[c] * S[c, i] * change[v, c]

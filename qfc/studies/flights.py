@@ -62,34 +62,56 @@ class FlightRecord:
         return self.spec.label or self.spec.companion or self.spec.scenario
 
 
+class _TickRows:
+    """``on_tick`` of a flight: per tick, for every vehicle, what a :class:`FlightRecord` keeps of the companion's
+    decision (t, mode, rotor given up, accommodated gamma, margins, psi', commanded thrusts, reference position,
+    (45)'s and the fast estimator's LOE, the observer's disturbance estimates)."""
+
+    def __init__(self, n: int):
+        self.n = n
+        self.rows: list[tuple[np.ndarray, ...]] = []
+
+    def __call__(self, record, plant) -> None:
+        n = self.n
+        d, diag, fast = record.decision, record.diagnosis, record.fault_estimate
+        zeros, nans = np.zeros((n, 4)), np.full((n, 3), np.nan)
+        self.rows.append((np.full(n, record.measurement.t),
+                          np.zeros(n, dtype=int) if d is None else d.mode.copy(),
+                          np.zeros(n, dtype=int) if d is None else d.failed_rotor.copy(),
+                          zeros if d is None else d.loe.copy(), nans if d is None else d.margins.copy(),
+                          record.estimate.eta2[:, 2].copy(), record.rotors.thrust.copy(),
+                          record.reference.position.copy(),
+                          zeros if diag is None else diag.loe_estimate.copy(),
+                          zeros if fast is None else fast.loe.copy(),
+                          np.concatenate([record.estimate.xi3, record.estimate.eta3], axis=1)))
+
+    def columns(self, k: int) -> list[np.ndarray]:
+        """The first ``k`` ticks' rows as columns, each (k, N, ...)."""
+        return [np.stack(c) for c in zip(*self.rows[:k], strict=True)]
+
+
+def _record(spec: FlightSpec, columns: list[np.ndarray], i: int, truth: dict[str, np.ndarray],
+            errors: dict[str, np.ndarray], events: list[tuple[float, int, str, str]], t_max: float,
+            wall: float) -> FlightRecord:
+    """Vehicle i's :class:`FlightRecord` from a flight's :class:`_TickRows` columns."""
+    c = [col[:, i] for col in columns]
+    return FlightRecord(spec, c[0], c[1], c[2], c[3], c[4], c[5], c[6], truth, errors, c[7], c[8], c[9], c[10],
+                        events, t_max, wall)
+
+
 def fly(spec: FlightSpec) -> FlightRecord:
     from qfc.sim import simulate
 
-    rows: list[tuple] = []
-    zeros, nans = np.zeros(4), np.full(3, np.nan)
-
-    def tap(record, plant) -> None:
-        d, diag, fast = record.decision, record.diagnosis, record.fault_estimate
-        mode, failed = (0, 0) if d is None else (int(d.mode[0]), int(d.failed_rotor[0]))
-        rows.append((record.measurement.t, mode, failed,
-                     zeros if d is None else d.loe[0].copy(), nans if d is None else d.margins[0].copy(),
-                     record.estimate.eta2[0, 2], record.rotors.thrust[0].copy(), record.reference.position[0].copy(),
-                     zeros if diag is None else diag.loe_estimate[0].copy(),
-                     zeros if fast is None else fast.loe[0].copy(),
-                     np.concatenate([record.estimate.xi3[0], record.estimate.eta3[0]])))
-
+    tap = _TickRows(1)
     start = time.perf_counter()
     truth, stack = simulate(spec.scenario, spec.companion_overrides, spec.plant_overrides, duration=spec.duration,
                             seed=spec.seed, on_tick=tap, companion=spec.companion)
     wall = time.perf_counter() - start
-    n = min(len(rows), len(truth["t"]))
-    col = list(zip(*rows[:n], strict=True))
+    n = min(len(tap.rows), len(truth["t"]))
     truth = {k: v[:n] for k, v in truth.items()}
     events = list(stack.supervisor.events) if stack.supervisor is not None else []
-    return FlightRecord(spec, np.array(col[0]), np.array(col[1]), np.array(col[2]), np.array(col[3]),
-                        np.array(col[4]), np.array(col[5]), np.array(col[6]), truth,
-                        tracking_errors(truth, stack.trajectory), np.array(col[7]), np.array(col[8]),
-                        np.array(col[9]), np.array(col[10]), events, stack.p.T_max, wall)
+    return _record(spec, tap.columns(n), 0, truth, tracking_errors(truth, stack.trajectory), events, stack.p.T_max,
+                   wall)
 
 
 def fly_many(specs: list[FlightSpec], jobs: int = 1, progress: bool = True) -> list[FlightRecord]:
@@ -158,38 +180,18 @@ def fly_batched(specs: list[FlightSpec]) -> list[FlightRecord]:
     from qfc.studies.batch import fly_batch
 
     first = specs[0]
-    n = len(specs)
-    rows: list[tuple] = []
-
-    def tap(record, plant) -> None:
-        d, diag, fast = record.decision, record.diagnosis, record.fault_estimate
-        zeros, nans = np.zeros((n, 4)), np.full((n, 3), np.nan)
-        rows.append((np.full(n, record.measurement.t),
-                     np.zeros(n, dtype=int) if d is None else d.mode.copy(),
-                     np.zeros(n, dtype=int) if d is None else d.failed_rotor.copy(),
-                     zeros if d is None else d.loe.copy(), nans if d is None else d.margins.copy(),
-                     record.estimate.eta2[:, 2].copy(), record.rotors.thrust.copy(),
-                     record.reference.position.copy(),
-                     zeros if diag is None else diag.loe_estimate.copy(),
-                     zeros if fast is None else fast.loe.copy(),
-                     np.concatenate([record.estimate.xi3, record.estimate.eta3], axis=1)))
-
+    tap = _TickRows(len(specs))
     flight = fly_batch(first.scenario, [s.seed for s in specs], first.duration, first.companion,
                        first.companion_overrides, first.plant_overrides, keep_truth=True, on_tick=tap)
-    k = min(len(rows), flight.steps)
-    columns = [np.stack(c) for c in zip(*rows[:k], strict=True)]  # each (K, N, ...)
-    truth0 = flight.vehicle(0)
-    t = truth0["t"][:k]
+    k = min(len(tap.rows), flight.steps)
+    columns = tap.columns(k)
     trajectory = flight.stack.trajectory
-    reference = reference_samples(trajectory, t)
+    reference = reference_samples(trajectory, flight.vehicle(0)["t"][:k])  # every vehicle flies the same one
     out = []
     for i, spec in enumerate(specs):
         truth = {name: column[:k] for name, column in flight.vehicle(i).items()}
-        out.append(FlightRecord(spec, columns[0][:, i], columns[1][:, i], columns[2][:, i], columns[3][:, i],
-                                columns[4][:, i], columns[5][:, i], columns[6][:, i], truth,
-                                tracking_errors(truth, trajectory, reference), columns[7][:, i], columns[8][:, i],
-                                columns[9][:, i], columns[10][:, i], _events_of(flight, i), flight.stack.p.T_max,
-                                flight.wall_s))
+        out.append(_record(spec, columns, i, truth, tracking_errors(truth, trajectory, reference),
+                           _events_of(flight, i), flight.stack.p.T_max, flight.wall_s))
     return out
 
 

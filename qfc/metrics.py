@@ -12,6 +12,7 @@ import numpy as np
 from qfc.trajectory import Trajectory
 
 AXES = ("x", "y", "z", "xi", "psi")
+LOST_TILT_DEG = 60.0  # deg: past this roll or pitch the vehicle is lost (every report's and qfc campaign's default)
 
 
 def reference_samples(trajectory: Trajectory, t: np.ndarray) -> np.ndarray:
@@ -27,6 +28,12 @@ def tracking_errors(truth: dict[str, np.ndarray], trajectory: Trajectory,
     ex, ey, ez = truth["x"] - ref[:, 0], truth["y"] - ref[:, 1], truth["z"] - ref[:, 2]
     epsi = np.angle(np.exp(1j * (truth["psi"] - ref[:, 3])))
     return {"x": ex, "y": ey, "z": ez, "xi": np.sqrt(ex**2 + ey**2 + ez**2), "psi": epsi}
+
+
+def first_tilt_past(phi: np.ndarray, theta: np.ndarray, tilt_deg: float = LOST_TILT_DEG) -> int | None:
+    """Index of the first sample whose |roll| or |pitch| (rad) exceeds ``tilt_deg``; None where none does."""
+    over = np.flatnonzero(np.degrees(np.maximum(np.abs(phi), np.abs(theta))) > tilt_deg)
+    return int(over[0]) if over.size else None
 
 
 def rms_index(t: np.ndarray, error: np.ndarray, window: float = 2.0) -> np.ndarray:

@@ -51,6 +51,7 @@ import numpy as np
 
 from qfc.argtypes import OptionError
 from qfc.config import ConfigError, Section, load_toml, merge, resolve
+from qfc.metrics import LOST_TILT_DEG
 from qfc.scenario import COMPANION_TABLES, PLANT_TABLES
 
 CAMPAIGN_DIR = "campaigns"  # configs/campaigns/
@@ -94,7 +95,7 @@ class CampaignSpec:
     seeds: list[int]
     batch: int = DEFAULT_BATCH
     rms_from: float = 5.0
-    lost_tilt_deg: float = 60.0
+    lost_tilt_deg: float = LOST_TILT_DEG
     axes: list[Axis] = field(default_factory=list)
     plant_overrides: dict[str, Any] = field(default_factory=dict)
     companion_overrides: dict[str, Any] = field(default_factory=dict)
@@ -167,7 +168,7 @@ def load_campaign(path: str | Path) -> CampaignSpec:
             name=head.string("name", file.stem), source=src, scenario=scenario, companion=companion,
             duration=duration, seeds=_seeds(Section(data.get("seeds"), src, ("seeds",))),
             batch=head.integer("batch", DEFAULT_BATCH, lo=1), rms_from=rms_from,
-            lost_tilt_deg=head.number("lost_tilt_deg", 60.0, lo=0.0, lo_open=True, hi=180.0),
+            lost_tilt_deg=head.number("lost_tilt_deg", LOST_TILT_DEG, lo=0.0, lo_open=True, hi=180.0),
             axes=_axes(Section(data.get("sweep"), src, ("sweep",))),
         )
     except CampaignError:
@@ -344,7 +345,7 @@ class ChunkScorer:
     (module docstring)."""
 
     def __init__(self, n: int, trajectory: Any, rms_from: float,
-                 progress: Callable[[int], None] | None = None, lost_tilt_deg: float = 60.0):
+                 progress: Callable[[int], None] | None = None, lost_tilt_deg: float = LOST_TILT_DEG):
         self.n, self.trajectory, self.rms_from = n, trajectory, rms_from
         self.lost_tilt = float(np.deg2rad(lost_tilt_deg))
         self.lost_at = np.full(n, np.nan)  # sim time of the first tick past lost_tilt_deg (NaN: never)

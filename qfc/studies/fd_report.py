@@ -18,7 +18,7 @@ import numpy as np
 from qfc.diagnosers.bounds import Calibration, load_calibration
 from qfc.diagnosers.isolation import identification_matrix
 from qfc.diagnosers.reduced_ftsmo import CHANNELS
-from qfc.metrics import falling, first_after, rising, rms_index, windows
+from qfc.metrics import LOST_TILT_DEG, falling, first_after, first_tilt_past, rising, rms_index, windows
 from qfc.model import load_vehicle, mixer_matrix
 from qfc.scenario import load_scenario
 from qfc.studies.fd_flights import (
@@ -31,8 +31,6 @@ from qfc.studies.fd_flights import (
     vehicles_text,
 )
 
-LOST_TILT_DEG = 60.0  # a vehicle past this roll or pitch is lost (qfc.studies.flights.lost, qfc campaign's default)
-
 
 def lost_at(f: Flight, tilt_deg: float = LOST_TILT_DEG) -> float | None:
     """When the flight's vehicle was lost (|roll| or |pitch| past ``tilt_deg``, qfc.studies.flights.lost): from
@@ -40,10 +38,9 @@ def lost_at(f: Flight, tilt_deg: float = LOST_TILT_DEG) -> float | None:
     recording cut at the loss); None: not lost (or no way to tell, as for qfc campaign's change-tick flights)."""
     if "phi" in f.truth and "theta" in f.truth:
         n = len(f.t)
-        tilt = np.degrees(np.maximum(np.abs(f.truth["phi"][:n]), np.abs(f.truth["theta"][:n])))
-        over = np.flatnonzero(tilt > tilt_deg)
-        if over.size:
-            return float(f.t[over[0]])
+        k = first_tilt_past(f.truth["phi"][:n], f.truth["theta"][:n], tilt_deg)
+        if k is not None:
+            return float(f.t[k])
     return f.lost_at
 
 

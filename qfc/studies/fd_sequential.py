@@ -32,13 +32,12 @@ import numpy as np
 from qfc.config import Section
 from qfc.diagnosers.sequential import SequentialDiagnoser, read_settings
 from qfc.messages import Measurement
-from qfc.metrics import windows
+from qfc.metrics import LOST_TILT_DEG, first_tilt_past, windows
 from qfc.studies.fd_flights import Flight, replay_flight, scenario_companion
 from qfc.studies.fd_report import identification_table, score_flight
 
 TRUTH_KEYS = ("phi", "theta", "T_cmd1", "T_cmd2", "T_cmd3", "T_cmd4", "z", "on_ground")
 THESIS_SCENARIO = "fd_nominal"  # the thesis diagnoser's settings and bounds (helix47_gusts) come from here
-LOST_TILT_DEG = 60.0  # as qfc campaign's lost_tilt_deg
 
 
 
@@ -237,11 +236,9 @@ def load(folder: Path) -> list[dict[str, Any]]:
         truth = {k: z[f"truth_{k}"] for k in TRUTH_KEYS if f"truth_{k}" in z}
         inputs, gamma = z["inputs"], z["gamma"]
         # A lost vehicle (|roll| or |pitch| past LOST_TILT_DEG) is scored up to the loss only.
-        tilt = np.degrees(np.maximum(np.abs(truth["phi"]), np.abs(truth["theta"])))
-        lost = np.flatnonzero(tilt > LOST_TILT_DEG)
-        meta["lost_at"] = float(inputs[lost[0], 0]) if lost.size else None
-        if lost.size:
-            n = int(lost[0])
+        n = first_tilt_past(truth["phi"], truth["theta"], LOST_TILT_DEG)
+        meta["lost_at"] = None if n is None else float(inputs[n, 0])
+        if n is not None:
             inputs, gamma, truth = inputs[:n], gamma[:n], {k: v[:n] for k, v in truth.items()}
         out.append({"inputs": inputs, "gamma": gamma, "meta": meta, "dt": meta["dt"],
                     "bandwidth": meta["rotor_bandwidth"], "truth": truth})

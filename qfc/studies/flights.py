@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from qfc.metrics import reference_samples, tracking_errors
+from qfc.metrics import LOST_TILT_DEG, first_tilt_past, reference_samples, tracking_errors
 
 BATCH_SIZE = 5  # vehicles per batch flight at most (a batch flight's rows depend on its size to the last bits)
 
@@ -134,11 +134,10 @@ def fly_many(specs: list[FlightSpec], jobs: int = 1, progress: bool = True) -> l
     return out
 
 
-def lost(record: FlightRecord, after: float = 0.0, tilt_deg: float = 60.0) -> bool:
+def lost(record: FlightRecord, after: float = 0.0, tilt_deg: float = LOST_TILT_DEG) -> bool:
     """The vehicle is lost: after ``after`` it tipped past ``tilt_deg`` of roll or pitch."""
     m = record.truth["t"] >= after
-    tilt = np.rad2deg(np.maximum(np.abs(record.truth["phi"][m]), np.abs(record.truth["theta"][m])))
-    return bool(tilt.size and tilt.max() > tilt_deg)
+    return first_tilt_past(record.truth["phi"][m], record.truth["theta"][m], tilt_deg) is not None
 
 
 def fly_many_batched(specs: list[FlightSpec], jobs: int = 1, progress: bool = True,

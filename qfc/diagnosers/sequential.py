@@ -299,13 +299,14 @@ class SequentialDiagnoser:
         # 5. Release: downward CUSUM on the alarmed rotors against the level the identified loss should show
         # now (the Kalman model's lagged y / T); the filter (4.) updates while R = 0, predicts only otherwise.
         alarmed = self.alarms & run
-        expect = (self.lag * self.y + (1.0 - self.lag) * self._lag_input(T) * self.gamma) / Tsafe
+        u = self._lag_input(T)  # the identification model's lag input this tick (4.)
+        expect = (self.lag * self.y + (1.0 - self.lag) * u * self.gamma) / Tsafe
         changing = (alarmed & (x < expect - 0.5 * self.nu)).any(axis=1)  # an alarmed loss seems to be ending
         if alarmed.any():
             incr = (expect / var_eff) * (0.5 * expect - x)
             self.R = np.where(alarmed, np.maximum(0.0, self.R + incr), self.R)
             update = alarmed & (self.R <= 0.0)
-            self._kalman(update, T, f_own, 1.0 / gWg, predict=alarmed & ~update, u=self._lag_input(T))
+            self._kalman(update, T, f_own, 1.0 / gWg, predict=alarmed & ~update, u=u)
             released = alarmed & (self.R > self.h_release)
             if released.any():
                 self.alarms &= ~released

@@ -33,7 +33,7 @@ from qfc.config import Section
 from qfc.diagnosers.sequential import SequentialDiagnoser, read_settings
 from qfc.messages import Measurement
 from qfc.metrics import LOST_TILT_DEG, first_tilt_past, windows
-from qfc.studies.fd_flights import Flight, replay_flight, scenario_companion
+from qfc.studies.fd_flights import Flight, recorded_ticks, replay_flight, scenario_companion
 from qfc.studies.fd_report import identification_table, score_flight
 
 TRUTH_KEYS = ("phi", "theta", "T_cmd1", "T_cmd2", "T_cmd3", "T_cmd4", "z", "on_ground")
@@ -47,19 +47,15 @@ THESIS_SCENARIO = "fd_nominal"  # the thesis diagnoser's settings and bounds (he
 def replay(diag: SequentialDiagnoser, inputs: np.ndarray, bandwidth: float, dt: float,
            record: bool = True) -> dict[str, np.ndarray]:
     """Run ``diag`` (one vehicle) over recorded diagnoser inputs (rows t, position (3), eta1 (3), commanded
-    thrust (4); the companion's rotor model gives the expected thrust), as tools/fd_tune.py records them."""
-    from qfc.actuators import RotorModel
-
-    model = RotorModel(1, bandwidth)
+    thrust (4); the companion's rotor model gives the expected thrust: qfc.studies.fd_flights.recorded_ticks), as
+    tools/fd_tune.py records them."""
     n = len(inputs)
     out = {k: np.zeros((n, 4)) for k in ("e", "S", "x", "var", "loe", "interval", "gamma")}
     out["alarms"] = np.zeros((n, 4), dtype=bool)
     out["detected"] = np.zeros(n, dtype=bool)
     out["active"] = np.zeros(n, dtype=bool)
-    for k, row in enumerate(inputs):
-        meas = Measurement(row[0], row[None, 1:4], row[None, 4:7])
-        d = diag.step(meas, None, model.thrust.copy(), dt)
-        model.step(row[None, 7:11], dt)
+    for k, (meas, thrust) in enumerate(recorded_ticks(inputs, bandwidth, dt)):
+        d = diag.step(meas, None, thrust, dt)
         if record:
             out["e"][k] = d.filtered[0]
             out["S"][k] = diag.statistic[0]

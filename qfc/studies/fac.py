@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from qfc.metrics import rms_index
-from qfc.studies.flights import FlightRecord, FlightSpec, fly_many, fly_many_batched, lost
+from qfc.studies.compare import plant_overrides
+from qfc.studies.flights import FlightRecord, FlightSpec, fly_specs, lost
 
 TABLE8_COMPANIONS = ("baseline", "fac", "default")
 THESIS_TABLE8 = {"FAC": (0.0683, 0.0750, 0.0754, 0.7092), "CTC": (0.1158, 0.1323, 0.1695, 1.3391)}
@@ -45,26 +46,13 @@ def mean_index(records: list[FlightRecord], axis: str, t0: float = 5.0, window: 
     return float(curve[t >= t0].mean())
 
 
-def fly(specs: list[FlightSpec], jobs: int, single: bool = False) -> list[FlightRecord]:
-    """``specs`` flown on the batch engine, or one by one in-process (``single``)."""
-    return fly_many(specs, jobs) if single else fly_many_batched(specs, jobs)
-
-
-def vehicle_overrides(scenario: str, profile: str | None, draw: int | None) -> dict:
-    """The plant overrides of one flight on drawn vehicle ``draw`` (None: the scenario's vehicle) and plant
-    ``profile`` (None: the scenario's), as ``qfc report compare`` makes them."""
-    from qfc.studies.compare import plant_overrides
-
-    return plant_overrides(scenario, profile, draw)
-
-
 def table8(seeds: list[int], jobs: int, companions: tuple[str, ...] = TABLE8_COMPANIONS,
            duration: float | None = None, single: bool = False, draw: int | None = None,
            profile: str | None = None) -> dict[str, list[FlightRecord]]:
-    plant = vehicle_overrides("fac_table8", profile, draw)
+    plant = plant_overrides("fac_table8", profile, draw)
     specs = [FlightSpec("fac_table8", s, companion=c, duration=duration, plant_overrides=plant, label=c)
              for c in companions for s in seeds]
-    flown = fly(specs, jobs, single)
+    flown = fly_specs(specs, jobs, single)
     return {c: [r for r in flown if r.spec.companion == c] for c in companions}
 
 
@@ -100,7 +88,7 @@ def sweep(seeds: list[int], jobs: int, rotors: tuple[int, ...] = (1, 2, 3, 4), s
           companions: tuple[str, ...] = SWEEP_COMPANIONS, onset: float = 30.0,
           duration: float | None = None, single: bool = False, draw: int | None = None,
           profile: str | None = None) -> dict[tuple[str, int, float], list[FlightRecord]]:
-    base = vehicle_overrides("fac_sweep", profile, draw)
+    base = plant_overrides("fac_sweep", profile, draw)
     specs = []
     for c in companions:
         for r in rotors:
@@ -109,7 +97,7 @@ def sweep(seeds: list[int], jobs: int, rotors: tuple[int, ...] = (1, 2, 3, 4), s
                     plant = {**base, "faults": [{"rotor": r, "loe": g, "at": onset}]}
                     specs.append(FlightSpec("fac_sweep", s, companion=c, duration=duration, label=f"{c} r{r} {g:g}",
                                             plant_overrides=plant))
-    flown = fly(specs, jobs, single)
+    flown = fly_specs(specs, jobs, single)
     out: dict[tuple[str, int, float], list[FlightRecord]] = {}
     for spec, rec in zip(specs, flown, strict=True):
         fault = spec.plant_overrides["faults"][0]

@@ -134,6 +134,12 @@ def fly_many(specs: list[FlightSpec], jobs: int = 1, progress: bool = True) -> l
     return out
 
 
+def fly_specs(specs: list[FlightSpec], jobs: int = 1, single: bool = False) -> list[FlightRecord]:
+    """``specs`` flown on the batch engine (:func:`fly_many_batched`), or one by one in-process with ``single``
+    (:func:`fly_many`): the reports' ``--single``."""
+    return fly_many(specs, jobs) if single else fly_many_batched(specs, jobs)
+
+
 def lost(record: FlightRecord, after: float = 0.0, tilt_deg: float = LOST_TILT_DEG) -> bool:
     """The vehicle is lost: after ``after`` it tipped past ``tilt_deg`` of roll or pitch."""
     m = record.truth["t"] >= after

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qfc.studies.flights import FlightRecord, FlightSpec, fly_many, fly_many_batched
+from qfc.studies.flights import FlightRecord, FlightSpec, fly_specs
 from qfc.supervisor.modes import ROTOR_FAILURE
 
 CASES = {1: "ftc_case1", 2: "ftc_case2", 3: "ftc_case3"}
@@ -214,7 +214,7 @@ def run_report_ftc(args) -> int:
                     if case == 2 and not args.skip_no_landing:
                         specs.append(spec_for(case, rotor, seed, realistic, auto_land=False, duration=args.duration,
                                               vehicle=args.vehicle))
-    flown = (fly_many if args.single else fly_many_batched)(specs, max(1, args.jobs))
+    flown = fly_specs(specs, max(1, args.jobs), args.single)
     outcomes = [score(r, r.spec.scenario, r.spec.plant_overrides["faults"][0]["rotor"]) for r in flown]
     print()
     print(format_outcomes(outcomes))

@@ -213,9 +213,10 @@ def test_lockstep_steps_only_on_the_armed_answer_to_its_pose(plant, mav_peer, tm
         if k == 0:
             me.send(hello)  # a second hello, sent before the first pose reached the companion
             time.sleep(0.05)
-        me.send_raw(answer)
-        if k == 49:  # the last answer and the disarm back to back: one read of the socket takes both
+        if k == 49:  # a disarm stamped with the last pose, sent ahead of its answer: the plant must read it (and
+            # not step on it) before the answer lets it finish; sent after, a loaded plant could end first
             me.send_raw(me.pack(wire.actuator_message(pose.time_usec, np.zeros(4), False, True)))
+        me.send_raw(answer)
     assert child.wait(10) == 0, child.output
     truth = read_truth(log)
     for i in range(1, 5):

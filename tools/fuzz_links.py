@@ -500,12 +500,15 @@ def _free_port() -> int:
 
 
 class Attacker:
-    """Sends the planned cases to every target, paced over a wall-time window, from ordinary sockets or (spoofed
-    cases, with raw sockets) from the target's legitimate peer's address; replays captured frames."""
+    """Sends the planned cases to every target, paced on the flight's clock, from ordinary sockets or (spoofed
+    cases, with raw sockets) from the target's legitimate peer's address; replays captured frames. It stops at
+    ``deadline_usec`` of flight time, sent or not, so that every datagram it sent reaches processes that still
+    read their sockets (a lockstep flight can outrun it: what went out after the plant's exit was never read)."""
 
     def __init__(self, ports: Ports, cases: dict[str, list[Case]], rate: float, spoof_source: bool,
-                 sim_now: Callable[[], int], sniffer: Sniffer | None, seed: int):
+                 sim_now: Callable[[], int], sniffer: Sniffer | None, seed: int, deadline_usec: float = math.inf):
         self.ports = ports
+        self.deadline_usec = deadline_usec
         self.cases = cases
         self.rate = rate
         self.raw = RawSender() if spoof_source else None
@@ -567,7 +570,7 @@ class Attacker:
         burst_dt = 0.005
         per_burst = max(1, int(round(self.rate * burst_dt)))
         i = bursts = 0
-        while i < n and not self._stop.is_set():
+        while i < n and not self._stop.is_set() and self.sim_now() < self.deadline_usec:
             for _ in range(per_burst):
                 if i >= n:
                     break
@@ -668,7 +671,7 @@ def fly(opts: FlightOptions, key: Path | None, family: str | None, count: int, t
             if family == "flood":
                 rate = max(rate, FLOOD_FACTOR * NOMINAL_RATE)
             attacker = Attacker(ports, cases, rate, opts.spoof_source and RawSender.available(), sim_now, sniffer,
-                                opts.seed)
+                                opts.seed, deadline_usec=(opts.duration - opts.attack_end_margin) * 1e6)
             while sim_now() < opts.attack_start * 1e6 and fly_child.proc.poll() is None:
                 time.sleep(0.01)
             thread = threading.Thread(target=attacker.run, daemon=True, name="fuzz-attacker")

@@ -150,3 +150,18 @@ def print_error(verb: str, exc: Exception) -> int:
     """Print a user error as one line on stderr; returns the exit status (2)."""
     print(f"qfc {verb}: error: {exc}", file=sys.stderr)
     return 2
+
+
+def vehicle_list(text: str) -> list[int]:
+    """--vehicles: drawn vehicles as a comma-separated list of draws N and runs A-B (draw 0: the nominal one)."""
+    out: list[int] = []
+    for part in text.split(","):
+        a, sep, b = part.strip().partition("-")
+        try:
+            lo, hi = int(a), int(b) if sep else int(a)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected draws like 1-10 or 1,3,5-7") from None
+        if lo < 0 or hi < lo:
+            raise argparse.ArgumentTypeError(f"{text!r}: a run A-B needs 0 <= A <= B")
+        out += [v for v in range(lo, hi + 1) if v not in out]
+    return out

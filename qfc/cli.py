@@ -36,6 +36,7 @@ from qfc.argtypes import (
     OptionError,
     check_numeric_options,
     print_error,
+    vehicle_list,
 )
 from qfc.config import ConfigError
 
@@ -413,21 +414,6 @@ def cmd_keygen(args) -> int:
     print(f"qfc keygen: wrote a new signing key to {path} (mode 0600); give it to the plant, the companion and "
           f"the ground tools with --key {path} or export {KEY_ENV}={path}")
     return 0
-
-
-def vehicle_list(text: str) -> list[int]:
-    """--vehicles: drawn vehicles as a comma-separated list of draws N and runs A-B (draw 0: the nominal one)."""
-    out: list[int] = []
-    for part in text.split(","):
-        a, sep, b = part.strip().partition("-")
-        try:
-            lo, hi = int(a), int(b) if sep else int(a)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r}: expected draws like 1-10 or 1,3,5-7") from None
-        if lo < 0 or hi < lo:
-            raise argparse.ArgumentTypeError(f"{text!r}: a run A-B needs 0 <= A <= B")
-        out += [v for v in range(lo, hi + 1) if v not in out]
-    return out
 
 
 def cmd_calibrate(args) -> int:

@@ -21,19 +21,20 @@ from qfc.loop import FlightStack, TickRecord, companion_config
 from qfc.messages import Measurement
 from qfc.model import load_vehicle
 from qfc.pose_gate import PoseGate, predict
-from qfc.scenario import load_scenario
+from qfc.scenario import Scenario, load_scenario
 from qfc.wire import mavlink as wire
 from qfc.wire.frames import YawUnwrapper
 from sitl.plant import Plant, PlantConfig, plant_config
 from sitl.truthlog import COLUMNS
 
 
-def build(scenario: str, seeds: Sequence[int] | None = None, duration: float | None = None,
+def build(scenario: str | Scenario, seeds: Sequence[int] | None = None, duration: float | None = None,
           companion: str | None = None, companion_overrides: dict[str, Any] | None = None,
           plant_overrides: dict[str, Any] | None = None) -> tuple[Plant, FlightStack]:
-    """The plant of ``scenario`` with one vehicle per seed (default: the scenario's seed) and the companion stack
-    for as many vehicles; ``companion`` names the companion config (default: the scenario's)."""
-    scn = load_scenario(scenario)
+    """The plant of ``scenario`` (a name, or a loaded :class:`qfc.scenario.Scenario`) with one vehicle per seed
+    (default: the scenario's seed) and the companion stack for as many vehicles; ``companion`` names the companion
+    config (default: the scenario's)."""
+    scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     seeds = [scn.seed] if seeds is None else list(seeds)
     extra = {"plant": {"duration": duration or scn.duration, "seed": int(seeds[0])}}
     cfg = plant_config(scn.profile, merge(merge(scn.plant_overrides, plant_overrides or {}), extra), scn.source)
@@ -91,7 +92,7 @@ class LockstepPoses:
 
 
 def simulate(
-    scenario: str,
+    scenario: str | Scenario,
     companion_overrides: dict[str, Any] | None = None,
     plant_overrides: dict[str, Any] | None = None,
     duration: float | None = None,

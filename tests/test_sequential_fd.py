@@ -9,7 +9,7 @@ import pytest
 
 from qfc.config import ConfigError, Section
 from qfc.diagnosers.sequential import SequentialDiagnoser, read_settings
-from qfc.messages import Diagnosis
+from qfc.messages import Diagnosis, Measurement
 from sitl.plant import load_vehicle
 
 DT = 0.002
@@ -98,15 +98,21 @@ def test_simultaneous_faults_on_two_rotors_are_both_isolated():
     assert not any(d.alarms[0, 0] or d.alarms[0, 2] for d in ds)
 
 
-def test_sequential_fault_on_a_second_rotor_while_the_first_is_alarmed():
-    s = Synthetic(seed=4)
+@pytest.mark.parametrize("second", [2, 1])
+def test_sequential_fault_on_a_second_rotor_while_the_first_is_alarmed(second):
+    # Rotor 3 is on the other axis; rotor 2 shares rotor 1's (pitch): its loss pulls rotor 1's size in the fit over
+    # the alarmed set alone down, which read as "rotor 1's loss is ending" froze every test (and raised rotor 1's
+    # release sum); the fit with rotor 2 free keeps rotor 1's size, so rotor 2 is tested and alarmed.
+    s = Synthetic(seed=4 if second == 2 else 8)
     s.run(2.0)
     s.run(1.0, np.array([0.2, 0.0, 0.0, 0.0]))
-    ds = s.run(1.0, np.array([0.2, 0.0, 0.3, 0.0]))
-    t3 = _first(ds, lambda d: d.alarms[0, 2])
-    assert t3 is not None and t3 < 0.05
+    gamma = np.array([0.2, 0.0, 0.0, 0.0])
+    gamma[second] = 0.3
+    ds = s.run(1.0, gamma)
+    t2 = _first(ds, lambda d: d.alarms[0, second])
+    assert t2 is not None and t2 < 0.05
     assert all(d.alarms[0, 0] for d in ds)  # the first stays up
-    assert np.allclose(ds[-1].loe_estimate[0], [0.2, 0.0, 0.3, 0.0], atol=0.02)
+    assert np.allclose(ds[-1].loe_estimate[0], gamma, atol=0.02)
 
 
 def test_a_loss_below_the_design_size_does_not_alarm_but_a_larger_one_does():
@@ -240,3 +246,69 @@ def test_dead_time_and_onset_search_must_fit_the_buffer():
     with pytest.raises(ConfigError):
         read_settings(Section({"residual_delay": 0.3, "onset_search": 0.25, "onset_buffer": 0.5}, "test",
                               ("diagnoser",)))
+
+
+@pytest.mark.parametrize("drift_time", [0.0, 2.0])
+def test_a_loss_common_to_the_four_rotors_stays_out_of_an_alarmed_rotors_estimate(drift_time):
+    # A battery's sag: every rotor loses the same growing share (0.5 % a second, 3 % after 6 s) while rotor 3 is
+    # alarmed at 20 %. The common loss moves chi_z alone; with drift_time the heave level follows what the alarmed
+    # loss leaves of it: rotor 3's estimate stays near its own loss and no other rotor is named. Held (drift_time
+    # 0), the common loss is read as rotor 4's (its pair's partner: the heave and the weak yaw evidence) and part
+    # of it goes into rotor 3's estimate.
+    s = Synthetic(seed=9, drift_time=drift_time)
+    s.run(2.0)
+    s.run(1.0, np.array([0.0, 0.0, 0.2, 0.0]))
+    for k in range(int(round(6.0 / DT))):
+        common = 0.005 * k * DT
+        d = s.tick(np.array([[common, common, 0.2 + common, common]]))
+    if drift_time > 0:
+        assert d.alarms[0].tolist() == [False, False, True, False]
+        assert abs(d.loe_estimate[0, 2] - 0.2) < 0.025, d.loe_estimate
+    else:
+        assert d.alarms[0].tolist() == [False, False, True, True]
+        assert d.loe_estimate[0, 2] - 0.2 > 0.04, d.loe_estimate
+
+
+def test_a_bridged_pose_gap_keeps_the_statistics():
+    # A gap the loop calls one (more than 10 periods) restarts the residual observer and resets every statistic
+    # (settle_time again) unless bridge_gaps covers it: then the model carries the observer over the gap.
+    p = load_vehicle()
+    for bridge, still_active in ((0.0, False), (0.1, True)):
+        diag = SequentialDiagnoser(p, 1, DT, _settings(bridge_gaps=bridge))
+        T = np.full((1, 4), p.mass * p.g / 4.0)
+        position, eta1 = np.array([[0.0, 0.0, HOVER_Z]]), np.zeros((1, 3))
+        t = 0.0
+        for _ in range(int(round(1.5 / DT))):
+            diag.step(Measurement(t, position, eta1), None, T, DT)
+            t += DT
+        assert diag.active[0]
+        diag.reacquire(25)  # what the loop does after a gap of more than 10 periods, before the next pose
+        t += 0.03
+        diag.step(Measurement(t, position, eta1), None, T, 0.02)
+        assert bool(diag.active[0]) is still_active
+
+
+def test_a_replay_over_a_lossy_link_is_the_in_loop_diagnosis(tmp_path):
+    # The lab profile's link drops frames: a recording keeps a row per delivered pose and the replay
+    # (qfc.studies.fd_sequential.replay_gaps) steps the diagnoser as the loop does (the time since the last tick,
+    # clamped, a reacquire after a long gap). Its alarms are the ones of the same diagnoser flown in the loop.
+    from pathlib import Path
+
+    from qfc.sim import simulate
+    from qfc.studies import fd_sequential as fs
+
+    scenario, seed, vehicle, duration = "fdsharp_lab_thesis", 101, 11, 17.0
+    fs.record_one(scenario, seed, tmp_path, vehicle, duration)
+    rec = fs.load(Path(tmp_path))[0]
+    assert rec["gaps"]  # the link dropped frames
+    ticks, alarms = [], []
+
+    def tap(record, plant) -> None:
+        ticks.append(record.measurement.t)
+        alarms.append(record.diagnosis.alarms[0].copy())
+
+    simulate(scenario, None, {"plant": {"vehicle_draw": vehicle}}, duration, seed=seed, on_tick=tap)
+    np.testing.assert_array_equal(np.array(ticks), rec["inputs"][:, 0])
+    replayed = fs.replay_sequential_batch([rec], fs.sequential_settings(scenario))[0]["alarms"]
+    np.testing.assert_array_equal(np.array(alarms), replayed)
+    assert replayed[:, 0].any() and not replayed[:, 1:].any()  # rotor 1's loss at 15 s, isolated

@@ -103,7 +103,7 @@ from qfc.registry import register
 KEYS = {"type", "delta", "recursive_coefficients", "discretization", "sigma", "sigma_scale", "model_uncertainty",
         "design_loe", "threshold", "release_threshold", "release_hold", "baseline_time", "baseline_init",
         "identification_time", "residual_lag", "residual_delay", "onset_search", "correlation", "floor",
-        "min_height", "min_thrust_ratio", "settle_time", "min_thrust", "onset_buffer"}
+        "min_height", "min_thrust_ratio", "settle_time", "min_thrust", "onset_buffer", "bridge_gaps", "drift_time"}
 Z95 = 1.959964  # two-sided 95 % normal quantile
 
 
@@ -134,6 +134,14 @@ def read_settings(s: Section) -> dict[str, Any]:
         "settle_time": s.number("settle_time", 1.5, lo=0.0),
         "min_thrust": s.number("min_thrust", 0.2, lo=0.0, lo_open=True),
         "onset_buffer": s.number("onset_buffer", 0.5, lo=0.0, lo_open=True),
+        # Gaps in the poses (a lossy link) up to bridge_gaps s are bridged by the residual observer's model, as
+        # the thesis diagnoser's bridge_gaps does (qfc/diagnosers/fd.py); 0: one step over the gap, and a restart
+        # (every statistic settles again) after a gap the loop calls one.
+        "bridge_gaps": s.number("bridge_gaps", 0.0, lo=0.0),
+        # While a rotor is alarmed the heave level b_z follows what the alarmed losses leave unexplained of chi_z,
+        # with this time constant (s; 0: b is held while alarmed): a loss common to the four rotors that grows
+        # through a flight (the battery's sag, chi_z alone) is then no part of the alarmed rotor's estimate.
+        "drift_time": s.number("drift_time", 0.0, lo=0.0),
     }
     if any(x <= 0 for x in out["delta"] + out["sigma"] + out["sigma_scale"]):
         raise ConfigError(f"{s.where} delta, sigma, sigma_scale: every value must be > 0")
@@ -176,6 +184,10 @@ class SequentialDiagnoser:
         self.D = int(round(st["residual_delay"] / dt))  # dead time, ticks
         self.search = int(round(st["onset_search"] / dt))
         self.hold_ticks = int(round(st["release_hold"] / dt))
+        self.bridge_gaps = st["bridge_gaps"]
+        self.drift_gain = 0.0 if st["drift_time"] <= 0 else 1.0 - math.exp(-dt / st["drift_time"])
+        self._reacquire_samples = 0  # a restart asked for by the loop, done (or bridged) at the next step
+        self._last_t: float | None = None  # sim time of the previous pose
         self.reset_all()
 
     @classmethod
@@ -225,7 +237,11 @@ class SequentialDiagnoser:
 
     def reacquire(self, samples: int) -> None:
         """After a gap in the poses: the residual observer restarts from the measurements and every vehicle
-        settles again as after a take-off (qfc.observers.reacquire)."""
+        settles again as after a take-off (qfc.observers.reacquire); with ``bridge_gaps`` a gap up to that long is
+        bridged by the residual observer's model instead (decided at the next step, which knows the gap)."""
+        if self.bridge_gaps > 0.0:
+            self._reacquire_samples = samples
+            return
         self.observer.hosm.reacquire(samples)
         self._reset(np.ones(self.n, dtype=bool))
 
@@ -241,7 +257,18 @@ class SequentialDiagnoser:
         """One tick: the residuals (38) of the reduced FT-SMO (37) on this pose, then :meth:`decide`."""
         T = np.ascontiguousarray(expected_thrust, dtype=float)
         eta1 = np.ascontiguousarray(meas.eta1, dtype=float)
-        chi3 = self.observer.step(np.ascontiguousarray(meas.position, dtype=float), eta1, T, dt).copy()
+        step = dt
+        if self.bridge_gaps > 0.0:
+            gap = dt if self._last_t is None else meas.t - self._last_t
+            if self._reacquire_samples and gap > self.bridge_gaps:
+                self.observer.hosm.reacquire(self._reacquire_samples)
+                self._reset(np.ones(self.n, dtype=bool))
+            elif 1.5 * self.dt < gap <= self.bridge_gaps:
+                self.observer.predict(gap - self.dt, T, self.dt)  # the model over the gap, then one period
+                step = self.dt
+            self._reacquire_samples = 0
+        self._last_t = meas.t
+        chi3 = self.observer.step(np.ascontiguousarray(meas.position, dtype=float), eta1, T, step).copy()
         return self.decide(chi3, meas.position[:, 2], eta1, T, dt)
 
     def decide(self, chi3: np.ndarray, z: np.ndarray, eta1: np.ndarray, T: np.ndarray, dt: float) -> Diagnosis:
@@ -301,9 +328,22 @@ class SequentialDiagnoser:
         alarmed = self.alarms & run
         u = self._lag_input(T)  # the identification model's lag input this tick (4.)
         expect = (self.lag * self.y + (1.0 - self.lag) * u * self.gamma) / Tsafe
-        changing = (alarmed & (x < expect - 0.5 * self.nu)).any(axis=1)  # an alarmed loss seems to be ending
+        # An alarmed rotor's size in each fit A u {j} (N, j, i): where another rotor j has lost thrust too, the fit
+        # over A alone moves the alarmed sizes (a partner on the same axis pulls them down), the fit A u {j} does
+        # not. An alarmed loss seems to be ending for the test of j where it is low in the fit A u {j} ...
+        sized = f_sets / Tsafe[:, None, :]
+        low = (alarmed[:, None, :] & (sized < expect[:, None, :] - 0.5 * self.nu)).any(axis=2)  # (N, j)
+        # ... and its release test reads its size in the fit with the most suspected other rotor free while one is
+        # suspected (S_j > 0), in the fit over A alone otherwise.
+        x_release = x
+        if self.alarms.any():
+            others = np.where(self.alarms, 0.0, self.S)
+            suspect = (others > 0.0).any(axis=1)
+            if suspect.any():
+                j = np.argmax(others, axis=1)
+                x_release = np.where(suspect[:, None], sized[np.arange(self.n), j], x)
         if alarmed.any():
-            incr = (expect / var_eff) * (0.5 * expect - x)
+            incr = (expect / var_eff) * (0.5 * expect - x_release)
             self.R = np.where(alarmed, np.maximum(0.0, self.R + incr), self.R)
             update = alarmed & (self.R <= 0.0)
             self._kalman(update, T, f_own, 1.0 / gWg, predict=alarmed & ~update, u=u)
@@ -319,8 +359,8 @@ class SequentialDiagnoser:
         # 3. Detection and isolation: upward CUSUM on the rotors not alarmed.
         # Tests wait while an alarmed loss may be ending (its release sum is up, or its x is below the level
         # expected by more than nu / 2) and release_hold s after a release: the residuals are in transit then.
-        waiting = (self.tick <= self.hold_until) | (self.R > 0.0).any(axis=1) | changing
-        free = run & ~self.alarms & ~waiting[:, None]
+        waiting = (self.tick <= self.hold_until) | (self.R > 0.0).any(axis=1)
+        free = run & ~self.alarms & ~waiting[:, None] & ~low
         # The alarmed losses' signatures are known to a relative model_uncertainty only (the yaw residual lags
         # the others while they settle): what that leaves in x_j is allowed on top of the drift.
         allowance = self.mu * np.where(self.alarms, self.gamma, 0.0).sum(axis=1, keepdims=True)
@@ -338,6 +378,14 @@ class SequentialDiagnoser:
         quiet = active & ~self.alarms.any(axis=1) & ~(self.S > 0.5 * self.h).any(axis=1)
         if self.baseline_gain > 0 and quiet.any():
             self.baseline[quiet] += self.baseline_gain * (chi3[quiet] - self.baseline[quiet])
+        # 2b. While alarmed, the heave level follows the common loss (``drift_time``): chi_z - b_z less what the
+        # alarmed losses explain, -G_z y (y: the lagged fault force the identification model says the residuals
+        # show), is the fault-free spread plus the drift.
+        tracking = active & self.alarms.any(axis=1)
+        if self.drift_gain > 0 and tracking.any():
+            explained = -(G[:, 0, :] * np.where(self.alarms, self.y, 0.0)).sum(axis=1)
+            left = chi3[:, 0] - self.baseline[:, 0] - explained
+            self.baseline[tracking, 0] += self.drift_gain * left[tracking]
 
         detected = self.alarms.any(axis=1) | (self.S > self.h).any(axis=1)
         loe = np.clip(np.where(self.alarms, self.gamma, 0.0), 0.0, 1.0)

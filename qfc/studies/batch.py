@@ -39,6 +39,7 @@ import numpy as np
 
 from qfc.loop import FlightStack, TickRecord
 from qfc.messages import Measurement
+from qfc.scenario import Scenario
 from qfc.sim import LockstepPoses, build, link_effects
 from qfc.wire import mavlink as wire
 from qfc.wire.frames import YawUnwrapper
@@ -79,8 +80,9 @@ class BatchFlight:
         return {name: column[:, i] for name, column in self.truth.items()}
 
 
-def fly_batch(scenario: str, seeds: Sequence[int], duration: float | None = None, companion: str | None = None,
-              companion_overrides: dict[str, Any] | None = None, plant_overrides: dict[str, Any] | None = None,
+def fly_batch(scenario: str | Scenario, seeds: Sequence[int], duration: float | None = None,
+              companion: str | None = None, companion_overrides: dict[str, Any] | None = None,
+              plant_overrides: dict[str, Any] | None = None,
               keep_truth: bool = True,
               on_tick: Callable[[TickRecord, Plant], None] | None = None, threads: int = 1) -> BatchFlight:
     """Fly ``scenario`` for every seed at once (module docstring); ``on_tick(record, plant)`` after each step's

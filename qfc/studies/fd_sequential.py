@@ -24,20 +24,25 @@ import json
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from qfc.argtypes import vehicle_list
 from qfc.config import Section
 from qfc.diagnosers.sequential import SequentialDiagnoser, read_settings
 from qfc.messages import Measurement
 from qfc.metrics import LOST_TILT_DEG, first_tilt_past, windows
+from qfc.scenario import Scenario, load_scenario
 from qfc.studies.fd_flights import Flight, recorded_ticks, replay_flight, scenario_companion
 from qfc.studies.fd_report import identification_table, score_flight
 
 TRUTH_KEYS = ("phi", "theta", "T_cmd1", "T_cmd2", "T_cmd3", "T_cmd4", "z", "on_ground")
 THESIS_SCENARIO = "fd_nominal"  # the thesis diagnoser's settings and bounds (helix47_gusts) come from here
+THESIS_HELP = ("the scenario whose [diagnoser] and bounds the thesis's diagnoser replays with (default fd_nominal; "
+               "fd_nominal_lab for recordings of the lab profile)")
 
 
 
@@ -67,6 +72,45 @@ def replay(diag: SequentialDiagnoser, inputs: np.ndarray, bandwidth: float, dt: 
             out["alarms"][k] = d.alarms[0]
             out["detected"][k] = d.detected[0]
             out["active"][k] = diag.active[0]
+    return out
+
+
+def replay_gaps(diag: Any, rec: dict[str, Any]) -> dict[str, np.ndarray]:
+    """Run a one-vehicle diagnoser ``diag`` (the thesis's or the sequential) over one recording whose ticks are not
+    evenly spaced (a link that drops frames: a tick per delivered pose), as the loop runs it
+    (qfc.loop.FlightStack.step): the step is the time since the last tick, clamped to GAP_PERIODS periods, and a
+    longer gap asks the diagnoser to reacquire first; the companion's rotor model steps one period per tick.
+    :func:`replay_batch`'s columns."""
+    from qfc.actuators import RotorModel
+    from qfc.loop import GAP_PERIODS, REACQUIRE_WINDOW
+
+    dt, inp = rec["dt"], rec["inputs"]
+    model = RotorModel(1, rec["bandwidth"])
+    seq = isinstance(diag, SequentialDiagnoser)
+    K = len(inp)
+    out = {k: np.zeros((K, 4)) for k in ("residuals", "filtered", "fault_estimate", "loe_estimate")
+           + (("S", "x", "var", "interval") if seq else ())}
+    out["alarms"] = np.zeros((K, 4), dtype=bool)
+    out["detected"] = np.zeros(K, dtype=bool)
+    out["active"] = np.zeros(K, dtype=bool)
+    samples = max(1, int(round(REACQUIRE_WINDOW / dt)))
+    last_t: float | None = None
+    for k in range(K):
+        row = inp[k]
+        t = float(row[0])
+        step = dt if last_t is None else t - last_t
+        last_t = t
+        if step > GAP_PERIODS * dt and hasattr(diag, "reacquire"):
+            diag.reacquire(samples)
+        step = min(max(step, 1e-5), GAP_PERIODS * dt)
+        d = diag.step(Measurement(t, row[None, 1:4], row[None, 4:7]), None, model.thrust.copy(), step)
+        model.step(row[None, 7:11], dt)
+        out["residuals"][k], out["filtered"][k] = d.residuals[0], d.filtered[0]
+        out["fault_estimate"][k], out["loe_estimate"][k] = d.fault_estimate[0], d.loe_estimate[0]
+        out["alarms"][k], out["detected"][k] = d.alarms[0], d.detected[0]
+        if seq:
+            out["S"][k], out["x"][k], out["var"][k] = diag.statistic[0], diag.x_last[0], diag.var_last[0]
+            out["interval"][k], out["active"][k] = d.loe_interval[0], diag.active[0]
     return out
 
 
@@ -118,9 +162,11 @@ def replay_sequential_batch(recs: list[dict[str, Any]], settings: dict[str, Any]
     from qfc.model import load_vehicle
 
     outs: list[dict[str, np.ndarray]] = []
-    for group in _batches(recs, size):
+    for group in _batches([r for r in recs if not r["gaps"]], size):
         outs += replay_batch(SequentialDiagnoser(load_vehicle(), len(group), group[0]["dt"], settings), group)
-    return outs
+    even = iter(outs)  # the recordings with gaps one by one, in their places
+    return [replay_gaps(SequentialDiagnoser(load_vehicle(), 1, r["dt"], settings), r) if r["gaps"] else next(even)
+            for r in recs]
 
 
 def calibrate(recordings: list[dict[str, Any]], settings: dict[str, Any], margin: float = 0.5,
@@ -163,7 +209,21 @@ def calibrate(recordings: list[dict[str, Any]], settings: dict[str, Any], margin
             "flights": [f"{r['meta']['scenario']}:{r['meta']['seed']}" for r in recordings]}
 
 
-def record_one(scenario: str, seed: int, out: Path) -> str:
+def _recorded_flight(scenario: str) -> tuple[Scenario, dict[str, Any]]:
+    """The scenario and companion overrides a recording flies: the scenario's flight (the baseline's laws, nothing
+    acts on a diagnosis) with the cheap residual monitor in the loop instead of its diagnoser, whose table (its
+    settings, for the replays) is left out: the diagnosers are replayed on the recorded inputs."""
+    scn = load_scenario(scenario)
+    flown = replace(scn, companion_overrides={k: v for k, v in scn.companion_overrides.items() if k != "diagnoser"})
+    overrides = {k: v for k, v in scenario_companion(scenario).items() if k != "diagnoser"}
+    overrides["diagnoser"] = {"type": "residuals"}
+    return flown, overrides
+
+
+def record_one(scenario: str, seed: int, out: Path, vehicle: int | None = None, duration: float | None = None) -> str:
+    """One in-process flight (qfc.sim.simulate) of ``seed`` (on drawn vehicle ``vehicle``, the plant's
+    [plant] vehicle_draw, where given): a row per companion tick, so over a link that drops frames the rows are
+    the delivered poses (the truth is taken at their times)."""
     from qfc.sim import simulate
 
     rows: list[np.ndarray] = []
@@ -172,20 +232,19 @@ def record_one(scenario: str, seed: int, out: Path) -> str:
         m = record.measurement
         rows.append(np.concatenate([[m.t], m.position[0], m.eta1[0], record.rotors.thrust[0]]))
 
-    # The same flight as the scenario's (sharp: the baseline's laws, nothing acts on a diagnosis), with the cheap
-    # residual monitor in the loop instead: the diagnosers are replayed on the recorded inputs.
-    overrides = {k: v for k, v in scenario_companion(scenario).items() if k not in ("diagnoser",)}
-    overrides["diagnoser"] = {"type": "residuals"}
-    truth, stack = simulate(scenario, overrides, seed=seed, on_tick=tap, companion="baseline")
+    flown, overrides = _recorded_flight(scenario)
+    plant = None if vehicle is None else {"plant": {"vehicle_draw": int(vehicle)}}
+    truth, stack = simulate(flown, overrides, plant, duration, seed=seed, on_tick=tap, companion="baseline")
     data = np.array(rows)
-    n = len(data)
-    gamma = np.stack([truth[f"gamma{i}"][:n] for i in range(1, 5)], axis=1)
+    at = np.clip(np.searchsorted(truth["t"], data[:, 0] - 1e-9), 0, len(truth["t"]) - 1)  # the truth at the ticks
+    gamma = np.stack([truth[f"gamma{i}"][at] for i in range(1, 5)], axis=1)
     tilt = float(np.degrees(np.max(np.maximum(np.abs(truth["phi"]), np.abs(truth["theta"])))))
     meta = {"scenario": scenario, "seed": seed, "dt": stack.dt_nominal, "max_tilt_deg": tilt,
-            "rotor_bandwidth": stack.rotor_model.bandwidth, "date": time.strftime("%Y-%m-%d %H:%M:%S UTC")}
+            "rotor_bandwidth": stack.rotor_model.bandwidth, "vehicle": vehicle,
+            "date": time.strftime("%Y-%m-%d %H:%M:%S UTC")}
     path = out / f"seed{seed}.npz"
     np.savez_compressed(path, inputs=data, gamma=gamma, meta=json.dumps(meta),
-                        **{f"truth_{k}": truth[k][:n] for k in TRUTH_KEYS if k in truth})
+                        **{f"truth_{k}": truth[k][at] for k in TRUTH_KEYS if k in truth})
     return f"{path} (max tilt {tilt:.1f} deg)"
 
 
@@ -207,9 +266,8 @@ def record_batch(scenario: str, seeds: list[int], out: Path, duration: float | N
         s = plant.state
         states.append(np.stack([s[:, 6], s[:, 7], s[:, 2]], axis=1))
 
-    overrides = {k: v for k, v in scenario_companion(scenario).items() if k not in ("diagnoser",)}
-    overrides["diagnoser"] = {"type": "residuals"}
-    flight = fly_batch(scenario, seeds, duration, "baseline", overrides, keep_truth=False, on_tick=tap)
+    flown, overrides = _recorded_flight(scenario)
+    flight = fly_batch(flown, seeds, duration, "baseline", overrides, keep_truth=False, on_tick=tap)
     data, gamma, state = np.stack(rows, axis=1), np.stack(gammas, axis=1), np.stack(states, axis=1)
     lines = []
     for j, seed in enumerate(seeds):
@@ -236,8 +294,10 @@ def load(folder: Path) -> list[dict[str, Any]]:
         meta["lost_at"] = None if n is None else float(inputs[n, 0])
         if n is not None:
             inputs, gamma, truth = inputs[:n], gamma[:n], {k: v[:n] for k, v in truth.items()}
+        # Ticks not evenly spaced (a link that drops frames): replayed one by one with the loop's gap rules.
+        gaps = bool(len(inputs) > 1 and np.max(np.diff(inputs[:, 0])) > 1.5 * meta["dt"])
         out.append({"inputs": inputs, "gamma": gamma, "meta": meta, "dt": meta["dt"],
-                    "bandwidth": meta["rotor_bandwidth"], "truth": truth})
+                    "bandwidth": meta["rotor_bandwidth"], "truth": truth, "gaps": gaps})
     return out
 
 
@@ -277,7 +337,7 @@ def replay_thesis(rec: dict[str, Any]) -> Flight:
 def _as_flight(rec: dict[str, Any], o: dict[str, np.ndarray]) -> Flight:
     f = Flight(rec["meta"]["seed"], rec["inputs"][:, 0], o["residuals"], o["filtered"], o["detected"], o["alarms"],
                o["fault_estimate"], o["loe_estimate"], rec["gamma"], rec["truth"], 0.0,
-               lost_at=rec["meta"].get("lost_at"))
+               vehicle=rec["meta"].get("vehicle"), lost_at=rec["meta"].get("lost_at"))
     if "interval" in o:
         f.interval = o["interval"]  # type: ignore[attr-defined]
     return f
@@ -288,21 +348,23 @@ def sequential_flights(recs: list[dict[str, Any]], settings: dict[str, Any]) -> 
     return [_as_flight(r, o) for r, o in zip(recs, replay_sequential_batch(recs, settings), strict=True)]
 
 
-def thesis_flights(recs: list[dict[str, Any]], size: int = 25) -> list[Flight]:
-    """The thesis's diagnoser (fd_nominal's settings and bounds) replayed (batched) on ``recs``."""
+def thesis_flights(recs: list[dict[str, Any]], size: int = 25, scenario: str = THESIS_SCENARIO) -> list[Flight]:
+    """The thesis's diagnoser (the settings and bounds of ``scenario``, fd_nominal's by default) replayed
+    (batched) on ``recs``."""
     from qfc.diagnosers.bounds import load_calibration
     from qfc.diagnosers.fd import FaultDiagnoser
     from qfc.diagnosers.fd import read_settings as fd_settings
     from qfc.model import load_vehicle
 
-    table = scenario_companion(THESIS_SCENARIO)["diagnoser"]
-    settings = fd_settings(Section(table, THESIS_SCENARIO, ("diagnoser",)))
-    cal = load_calibration(table["bounds"], THESIS_SCENARIO)
-    out: list[Flight] = []
-    for group in _batches(recs, size):
-        diag = FaultDiagnoser(load_vehicle(), len(group), group[0]["dt"], settings, cal)
-        out += [_as_flight(r, o) for r, o in zip(group, replay_batch(diag, group), strict=True)]
-    return out
+    table = scenario_companion(scenario)["diagnoser"]
+    settings = fd_settings(Section(table, scenario, ("diagnoser",)))
+    cal = load_calibration(table["bounds"], scenario)
+    outs: list[dict[str, np.ndarray]] = []
+    for group in _batches([r for r in recs if not r["gaps"]], size):
+        outs += replay_batch(FaultDiagnoser(load_vehicle(), len(group), group[0]["dt"], settings, cal), group)
+    even = iter(outs)
+    return [_as_flight(r, replay_gaps(FaultDiagnoser(load_vehicle(), 1, r["dt"], settings, cal), r) if r["gaps"]
+                       else next(even)) for r in recs]
 
 
 def onset_metrics(f: Flight) -> list[dict[str, Any]]:
@@ -351,7 +413,8 @@ def _s(x: float | None, fmt: str = "{:.3f}") -> str:
     return "-" if x is None else fmt.format(x)
 
 
-def compare(folder: Path, sets: dict[str, Any], jobs: int = 1, full: bool = False) -> int:
+def compare(folder: Path, sets: dict[str, Any], jobs: int = 1, full: bool = False,
+            thesis_scenario: str = THESIS_SCENARIO) -> int:
     recs = load(folder)
     scenario = recs[0]["meta"]["scenario"]
     settings = sequential_settings(scenario, sets)
@@ -359,7 +422,7 @@ def compare(folder: Path, sets: dict[str, Any], jobs: int = 1, full: bool = Fals
     print(f"compare on {folder}: scenario {scenario}, {len(recs)} flights (seeds "
           f"{', '.join(str(r['meta']['seed']) for r in recs)}); lost (scored up to the loss): "
           f"{', '.join(lost) or 'none'}", flush=True)
-    seq, thesis = sequential_flights(recs, settings), thesis_flights(recs)
+    seq, thesis = sequential_flights(recs, settings), thesis_flights(recs, scenario=thesis_scenario)
     rows: dict[str, list[dict[str, Any]]] = {}
     for name, flights in (("thesis", thesis), ("sequential", seq)):
         per = [onset_metrics(f) for f in flights]
@@ -425,11 +488,11 @@ def summary(rows: dict[str, list[dict[str, Any]]]) -> None:
               f"lost {len(lost)} ({', '.join(lost) or 'none'}; scored up to the loss)")
 
 
-def false_alarms(folder: Path, sets: dict[str, Any], jobs: int = 1) -> int:
+def false_alarms(folder: Path, sets: dict[str, Any], jobs: int = 1, thesis_scenario: str = THESIS_SCENARIO) -> int:
     """Fault-free recordings: false alarms and detections of both diagnosers, and the largest CUSUM sum."""
     recs = load(folder)
     settings = sequential_settings(recs[0]["meta"]["scenario"], sets)
-    seq, thesis = sequential_flights(recs, settings), thesis_flights(recs)
+    seq, thesis = sequential_flights(recs, settings), thesis_flights(recs, scenario=thesis_scenario)
     for name, flights in (("thesis", thesis), ("sequential", seq)):
         sc = [score_flight(f) for f in flights]
         first = [f"seed {f.seed} r{r} {x:.1f}s" for f, s in zip(flights, sc, strict=True) for r, x in s["false_alarms"]]
@@ -486,6 +549,8 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--single", action="store_true", help="one in-process flight per seed (qfc.sim.simulate) "
                    "instead of one batch flight of all seeds")
     r.add_argument("--duration", type=float, default=None)
+    r.add_argument("--vehicles", default=None, help="drawn vehicles ([plant] vehicle_draw), e.g. 1-10 or 3,5: one "
+                   "in-process flight per vehicle, seeds --seed0 on (--seeds is ignored)")
     c = sub.add_parser("calibrate")
     c.add_argument("folders", type=Path, nargs="+")
     c.add_argument("--margin", type=float, default=0.5)
@@ -496,10 +561,12 @@ def main(argv: list[str] | None = None) -> int:
     m.add_argument("--set", nargs="*", default=[])
     m.add_argument("--jobs", type=int, default=1)
     m.add_argument("--full", action="store_true")
+    m.add_argument("--thesis", default=THESIS_SCENARIO, help=THESIS_HELP)
     f = sub.add_parser("false-alarms")
     f.add_argument("folder", type=Path)
     f.add_argument("--set", nargs="*", default=[])
     f.add_argument("--jobs", type=int, default=1)
+    f.add_argument("--thesis", default=THESIS_SCENARIO, help=THESIS_HELP)
     o = sub.add_parser("tradeoff")
     o.add_argument("--fault-free", type=Path, nargs="+", required=True)
     o.add_argument("--faults", type=Path, nargs="*", default=[])
@@ -508,14 +575,19 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     if a.cmd == "record":
         a.out.mkdir(parents=True, exist_ok=True)
-        seeds = list(range(a.seed0, a.seed0 + a.seeds))
-        print(f"recording {a.scenario}, seeds {seeds[0]}..{seeds[-1]} -> {a.out}", flush=True)
-        if not a.single:
+        vehicles: list[int | None] = [None] * a.seeds
+        if a.vehicles:
+            vehicles = list(vehicle_list(a.vehicles))
+        seeds = list(range(a.seed0, a.seed0 + len(vehicles)))
+        print(f"recording {a.scenario}, seeds {seeds[0]}..{seeds[-1]}"
+              + (f", vehicles {a.vehicles}" if a.vehicles else "") + f" -> {a.out}", flush=True)
+        if not a.single and not a.vehicles:
             for line in record_batch(a.scenario, seeds, a.out, a.duration):
                 print(f"  {line}", flush=True)
             return 0
         with ProcessPoolExecutor(max_workers=max(1, a.jobs)) as pool:
-            for line in pool.map(record_one, [a.scenario] * len(seeds), seeds, [a.out] * len(seeds)):
+            for line in pool.map(record_one, [a.scenario] * len(seeds), seeds, [a.out] * len(seeds), vehicles,
+                                 [a.duration] * len(seeds)):
                 print(f"  {line}", flush=True)
         return 0
     if a.cmd == "calibrate":
@@ -531,10 +603,10 @@ def main(argv: list[str] | None = None) -> int:
             a.out.write_text(json.dumps(res, indent=1))
         return 0
     if a.cmd == "compare":
-        return compare(a.folder, parse_sets(a.set), a.jobs, a.full)
+        return compare(a.folder, parse_sets(a.set), a.jobs, a.full, a.thesis)
     if a.cmd == "tradeoff":
         return tradeoff(a.fault_free, a.faults, a.thresholds, parse_sets(a.set))
-    return false_alarms(a.folder, parse_sets(a.set), a.jobs)
+    return false_alarms(a.folder, parse_sets(a.set), a.jobs, a.thesis)
 
 
 if __name__ == "__main__":

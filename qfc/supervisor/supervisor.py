@@ -151,6 +151,13 @@ class Supervisor:
         self._last_handover = -np.inf  # the latest of them
         self._any_touchdown = False  # a vehicle has touched down (its rotors spin down)
         self._idle = False  # the last decide() had nothing to do (_nothing_to_do)
+        self._idle_reset = False  # _nothing_to_do has reset the per-tick state since the last full decide()
+        # What an idle tick decides (every vehicle nominal, nothing failed or accommodated): read-only, shared by
+        # the idle ticks' decisions (a copy per tick was a fifth of the idle tick's cost at N = 1).
+        self._idle_modes = _read_only(np.full(n_vehicles, NOMINAL))
+        self._idle_failed = _read_only(np.zeros(n_vehicles, dtype=int))
+        self._idle_loe = _read_only(np.zeros((n_vehicles, 4)))
+        self._no_switch = _read_only(np.zeros(n_vehicles, dtype=bool))
         self._shift_clear = True  # the bumpless transfer's memory is all zero (no loss, no suspicion)
         self._last_thrust = np.full((n_vehicles, 4), np.nan)
         self._shift_loe = np.zeros((n_vehicles, 4))  # gamma the observer's model had at the last transfer
@@ -202,13 +209,15 @@ class Supervisor:
     def decide(self, meas: Measurement, est: StateEstimate, diagnosis: Diagnosis, fast: FaultEstimate | None,
                ref: Reference, dt: float) -> SupervisorDecision:
         s, t = self.s, meas.t
-        self._idle = False
-        failed_before = self.failed.copy()
-        with self._lock:
-            requests, self._land_requests = self._land_requests, []
+        requests: list[str] = []
+        if self._land_requests:  # filled by the GCS thread; taken under the lock (an empty list is read without)
+            with self._lock:
+                requests, self._land_requests = self._land_requests, []
         if (not requests and not diagnosis.alarms.any() and (fast is None or not fast.suspected.any())
                 and not self.failed.any() and not self.loe.any() and not self.modes.any()):  # NOMINAL is 0
             return self._nothing_to_do(ref)
+        self._idle = self._idle_reset = False
+        failed_before = self.failed.copy()
         flying = self.modes < EMERGENCY_LANDING
         # 1. The gamma to accommodate.
         alarms = diagnosis.alarms
@@ -301,14 +310,16 @@ class Supervisor:
 
     def _nothing_to_do(self, ref: Reference) -> SupervisorDecision:
         """:meth:`decide` when every vehicle flies nominal with nothing raised, nothing accommodated and no
-        landing asked for (the common tick): what its steps leave, without them."""
-        self._quiet[:] = 0.0
-        self._attack_since[:] = np.inf
-        self._attacking[:] = False
-        self.switched = np.zeros(self.n, dtype=bool)
+        landing asked for (the common tick): what its steps leave, without them (the resets once, on the first
+        idle tick after a full one: nothing else changes them)."""
+        if not self._idle_reset:
+            self._quiet[:] = 0.0
+            self._attack_since[:] = np.inf
+            self._attacking[:] = False
+            self.switched = self._no_switch
+            self._idle_reset = True
         self._idle = True
-        self.last = SupervisorDecision(self.modes.copy(), self.failed.copy(), self.loe.copy(), self.margins.copy(),
-                                       ref)
+        self.last = SupervisorDecision(self._idle_modes, self._idle_failed, self._idle_loe, self.margins.copy(), ref)
         return self.last
 
     def disturbance_shift(self, meas: Measurement, est: StateEstimate, fast: FaultEstimate | None,
@@ -427,10 +438,10 @@ class Supervisor:
 
     def allocate(self, allocation, wrench: Wrench, t: float) -> RotorThrusts:
         """The allocation for this tick's decision, slew-limited at hand-overs and spun down after touchdown."""
-        if self.switched.any():
+        if not self._idle and self.switched.any():  # an idle tick switches nothing
             self._handover_start[self.switched] = t
             self._last_handover = t
-        if self.loe.any() or self.failed.any():
+        if not self._idle and (self.loe.any() or self.failed.any()):
             out = allocation.step(wrench, 1.0 - self.loe, self.failed)
         else:  # nothing accommodated or given up: the plain allocation (the same numbers, fewer steps)
             out = allocation.step(wrench)
@@ -493,6 +504,11 @@ class Supervisor:
 
 
 _SOURCE = {0: "none", 1: "Ch. 3 identification (45)", 2: "fast estimate"}
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
 
 
 @kernel

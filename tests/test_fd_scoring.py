@@ -117,3 +117,22 @@ def test_identification_table_counts_a_lost_vehicle_up_to_its_loss_only():
     assert row["rotor"] == 2 and row["window"] == "[2,end)"
     assert abs(row["per_seed"][0] - 0.01) < 2e-3 and abs(row["per_seed"][1] - 0.02) < 2e-3
     assert 0.01 < row["mean"] < 0.02  # both seeds up to 6 s, the first alone after it
+
+
+def test_the_summary_groups_one_fault_seen_at_different_ticks(capsys):
+    # Over a link that drops frames each flight first sees a fault's end at its own tick (3.000 s here, 3.004 s
+    # there): one fault, one summary line over both flights.
+    from qfc.studies.fd_report import report_flights
+
+    flights = []
+    for seed, first_tick in ((1, 0.0), (2, 0.004)):
+        f = _flight()
+        f.seed = seed
+        f.t = f.t + first_tick
+        f.gamma[(f.t >= 1.0) & (f.t < 3.0), 0] = 0.2
+        _on(f, 1, 1.1, 3.2)
+        flights.append(f)
+    report_flights("synthetic", flights, {}, None, out=False)
+    summary = capsys.readouterr().out.split("Summary")[-1]
+    assert summary.count("end rotor 1") == 1 and "alarm off in 2/2 flights" in summary
+    assert summary.count("onset rotor 1") == 1 and "isolated in 2/2 flights" in summary

@@ -44,6 +44,13 @@ def lost_at(f: Flight, tilt_deg: float = LOST_TILT_DEG) -> float | None:
     return f.lost_at
 
 
+def _event_time(t: float) -> float:
+    """A fault's onset or end as the summary groups it over flights: to 0.1 s. Over a link that drops frames each
+    flight first sees it at its own first tick after it (60.000 s in one flight, 60.004 s in the next): one fault,
+    one summary line."""
+    return round(t, 1)
+
+
 def score_flight(f: Flight, tilt_deg: float = LOST_TILT_DEG) -> dict:
     """Events of one flight: onsets with delays, ends with delays, false alarms, wrong-rotor alarms, dropouts,
     false detections, and the loss of the vehicle.
@@ -183,7 +190,7 @@ def report_flights(name: str, flights: list[Flight], settings: dict, cal: Calibr
         for o in sc["onsets"]:
             det = "on" if o["detect_was_on"] else _s(o["detect"])
             print(f"{f.label:>9}{o['rotor']:>6}{o['at']:>8.2f}{o['gamma']:>7.2f}{det:>9}{_s(o['isolate']):>9}")
-            iso_delays.setdefault((o["rotor"], o["at"]), []).append(o["isolate"])
+            iso_delays.setdefault((o["rotor"], _event_time(o["at"])), []).append(o["isolate"])
     ends: dict[tuple[int, float], list[float | None]] = {}
     if any(sc["ends"] for sc in scores):
         print("\nFault ends: delay (s) of A_i falling after the fault ends")
@@ -191,7 +198,7 @@ def report_flights(name: str, flights: list[Flight], settings: dict, cal: Calibr
         for f, sc in zip(flights, scores, strict=True):
             for e in sc["ends"]:
                 print(f"{f.label:>9}{e['rotor']:>6}{e['at']:>8.2f}{_s(e['off']):>9}")
-                ends.setdefault((e["rotor"], e["at"]), []).append(e["off"])
+                ends.setdefault((e["rotor"], _event_time(e["at"])), []).append(e["off"])
 
     print("\nAlarm windows per rotor [on, off) against the truth")
     for f, sc in zip(flights, scores, strict=True):

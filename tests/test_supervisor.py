@@ -333,3 +333,18 @@ def test_follow_with_a_time_constant_averages_the_fast_filter_since_the_raise():
     late = np.array(rolls[30:])
     assert abs(late.mean() - mean[1]) < 0.5  # the mean is kept ...
     assert np.abs(late - mean[1]).max() < 0.5 * 5.0  # ... and the +-5 noise averaged (raw: 5)
+
+
+def test_a_fast_estimate_after_the_diagnosis_began_the_accommodation_opens_the_attack_window():
+    """A diagnoser faster than the fast estimator (the sequential one) begins the accommodation with a low first
+    estimate; the fast estimate taking the rotor over then opens the attack window as on a fresh accommodation:
+    followed at once (rate-limited), not through the lag (fac_sweep rotor 2 50 % with the sequential diagnoser:
+    1.21 m and 24 deg through the lag)."""
+    s = Script(loe_rate=50.0, loe_time_constant=0.1, attack_time=0.15)
+    s.tick(5)
+    s.alarms[1], s.identified[1] = True, 0.1
+    s.tick(3)
+    assert 0.0 < s.sup.loe[0, 1] < 0.1
+    s.suspected[1], s.fast[1] = True, 0.5
+    s.tick(10)
+    assert np.isclose(s.sup.loe[0, 1], 0.5)

@@ -136,6 +136,7 @@ class Supervisor:
         self.loe = np.zeros((n_vehicles, 4))  # accommodated gamma
         self._attack_since = np.full((n_vehicles, 4), np.inf)  # when each rotor's accommodation began
         self._attacking = np.zeros((n_vehicles, 4), dtype=bool)  # in its attack_time on the fast estimate now
+        self._fast_seen = np.zeros((n_vehicles, 4), dtype=bool)  # the fast estimate has led this accommodation
         self.failed = np.zeros(n_vehicles, dtype=int)
         self._quiet = np.zeros(n_vehicles)  # s the failed rotor's alarm has been down
         self._confirmed = np.zeros(n_vehicles, dtype=bool)  # the Ch. 3 diagnoser has raised the failed rotor's alarm
@@ -261,7 +262,11 @@ class Supervisor:
         # move of gamma moves the observer's disturbance estimate with it), rate-limited; a given-up rotor jumps
         # to 1 (the hand-over's slew limit smooths the thrusts).
         step = target - self.loe
-        fresh = (self.loe == 0) & (target > 0) & (source == 2)
+        # The fast estimate taking a rotor over for the first time in its accommodation opens the attack window,
+        # also where the Ch. 3 diagnosis began it (a diagnoser that alarms before the fast estimator: its first
+        # estimates lie low too, and followed through the lag a 50 % loss tipped the vehicle to 24 deg).
+        fresh = ~self._fast_seen & (target > 0) & (source == 2)
+        self._fast_seen |= fresh
         self._attack_since = np.where(fresh, t, np.where(target > 0, self._attack_since, np.inf))
         # The fast estimator's first estimates after an onset come from a filter that is still converging and lie
         # low: for attack_time the accommodated gamma follows every rise at once (rate-limited); falls, (45)'s
@@ -277,6 +282,7 @@ class Supervisor:
         step = np.clip(step, -s.loe_rate * dt, s.loe_rate * dt)
         self.loe = np.where(self.failed[:, None] > 0, target, self.loe + step)
         self.loe[self.loe < 1e-4] = 0.0
+        self._fast_seen &= (self.loe > 0) | (target > 0)  # the accommodation has ended: the next one is new
         # 3. Landing requests, touchdown.
         if requests and np.any(flying):
             self._begin_landing(np.flatnonzero(flying), t, meas, f"landing commanded ({requests[-1]})")
@@ -316,6 +322,7 @@ class Supervisor:
             self._quiet[:] = 0.0
             self._attack_since[:] = np.inf
             self._attacking[:] = False
+            self._fast_seen[:] = False
             self.switched = self._no_switch
             self._idle_reset = True
         self._idle = True

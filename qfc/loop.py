@@ -76,11 +76,43 @@ RESEND_WINDOW = 3
 GAP_PERIODS = 10
 
 
+def companion_data(name: str | Path, seen: tuple[str, ...] = ()) -> tuple[Path, dict[str, Any]]:
+    """A companion file's tables, its ``[companion]`` head resolved: ``base`` names a companion config whose
+    tables this one starts from, ``tables_from`` ({TABLE: CONFIG}) takes a table whole from another; a table the
+    file writes replaces the base's whole, not merged (a sequential [diagnoser] must not inherit the thesis
+    diagnoser's ``bounds``)."""
+    path = resolve(name, "companion")
+    data = dict(load_toml(path))
+    head = data.pop("companion", None)
+    if head is None:
+        return path, data
+    if str(path) in seen:
+        raise ConfigError(f"{path} [companion] base: a cycle ({' -> '.join(seen + (str(path),))})")
+    sec = Section(head if isinstance(head, dict) else None, str(path), ("companion",))
+    sec.check_known({"base", "tables_from"})
+    out: dict[str, Any] = {}
+    if "base" in head:
+        out = dict(companion_data(sec.string("base"), seen + (str(path),))[1])
+    sources = head.get("tables_from", {})
+    if not isinstance(sources, dict):
+        raise ConfigError(f"{path} [companion] tables_from: a table {{TABLE = \"CONFIG\"}}, got {sources!r}")
+    for table, source in sources.items():
+        if not isinstance(source, str) or not source:
+            raise ConfigError(f"{path} [companion] tables_from.{table}: a companion config name, got {source!r}")
+        other = companion_data(source, seen + (str(path),))[1]
+        if not isinstance(other.get(table), dict):
+            raise ConfigError(f"{path} [companion] tables_from.{table}: {source} has no [{table}] table")
+        out[table] = other[table]
+    out.update(data)
+    return path, out
+
+
 def companion_config(
     name: str | Path = "default", overrides: dict[str, Any] | None = None
 ) -> tuple[dict[str, Any], str]:
-    path = resolve(name, "companion")
-    return merge(load_toml(path), overrides or {}), str(path)
+    """A companion config (:func:`companion_data`) with ``overrides`` merged in, and its file's path."""
+    path, data = companion_data(name)
+    return merge(data, overrides or {}), str(path)
 
 
 def build_stack(scenario: str | None, config: str | None, trajectory: str | None) -> tuple[FlightStack, float | None]:

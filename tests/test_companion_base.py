@@ -1,0 +1,43 @@
+"""Companion configs built on another (qfc.loop.companion_data): ``[companion] base`` and ``tables_from``; a
+table the file writes replaces the base's whole."""
+
+from __future__ import annotations
+
+import pytest
+
+from qfc.config import ConfigError
+from qfc.loop import FlightStack, companion_config
+from qfc.model import load_vehicle
+
+
+def test_the_sequential_companion_is_the_default_with_sharps_diagnoser():
+    seq, _ = companion_config("sequential")
+    default, _ = companion_config("default")
+    sharp, _ = companion_config("sharp")
+    assert "companion" not in seq
+    assert seq["diagnoser"] == sharp["diagnoser"] and "bounds" not in seq["diagnoser"]
+    assert {k: v for k, v in seq.items() if k != "diagnoser"} == {k: v for k, v in default.items() if k != "diagnoser"}
+    stack = FlightStack(seq, "sequential", load_vehicle())
+    assert type(stack.diagnoser).__name__ == "SequentialDiagnoser" and stack.supervisor is not None
+
+
+def test_a_written_table_replaces_the_bases_whole_and_overrides_still_merge(tmp_path):
+    path = tmp_path / "mine.toml"
+    path.write_text('[companion]\nbase = "default"\n\n[diagnoser]\ntype = "residuals"\n')
+    cfg, src = companion_config(str(path), {"diagnoser": {"delta": [2.0, 30.0, 30.0, 0.6]}})
+    assert src == str(path)
+    assert cfg["diagnoser"] == {"type": "residuals", "delta": [2.0, 30.0, 30.0, 0.6]}  # no "bounds" from default
+    assert cfg["supervisor"] == companion_config("default")[0]["supervisor"]
+
+
+@pytest.mark.parametrize("head, message", [
+    ('base = "default"\nparent = "x"', "parent: unknown key"),
+    ('tables_from = { diagnoser = "baseline" }', "baseline has no [diagnoser]"),
+    ('tables_from = { supervisor = 3 }', "a companion config name"),
+    ('base = "SELF"', "a cycle"),
+])
+def test_bad_heads_are_refused(tmp_path, head, message):
+    path = tmp_path / "bad.toml"
+    path.write_text("[companion]\n" + head.replace("SELF", str(path)) + "\n")
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[")):
+        companion_config(str(path))

@@ -88,7 +88,9 @@ def companion_data(name: str | Path, seen: tuple[str, ...] = ()) -> tuple[Path, 
         return path, data
     if str(path) in seen:
         raise ConfigError(f"{path} [companion] base: a cycle ({' -> '.join(seen + (str(path),))})")
-    sec = Section(head if isinstance(head, dict) else None, str(path), ("companion",))
+    if not isinstance(head, dict):
+        raise ConfigError(f"{path} companion: must be a table ([companion] with base and/or tables_from)")
+    sec = Section(head, str(path), ("companion",))
     sec.check_known({"base", "tables_from"})
     out: dict[str, Any] = {}
     if "base" in head:

@@ -35,9 +35,11 @@ def test_a_written_table_replaces_the_bases_whole_and_overrides_still_merge(tmp_
     ('tables_from = { diagnoser = "baseline" }', "baseline has no [diagnoser]"),
     ('tables_from = { supervisor = 3 }', "a companion config name"),
     ('base = "SELF"', "a cycle"),
+    ('companion = "default"', "must be a table"),
 ])
 def test_bad_heads_are_refused(tmp_path, head, message):
     path = tmp_path / "bad.toml"
-    path.write_text("[companion]\n" + head.replace("SELF", str(path)) + "\n")
+    text = head if head.startswith("companion =") else "[companion]\n" + head
+    path.write_text(text.replace("SELF", str(path)) + "\n")
     with pytest.raises(ConfigError, match=message.replace("[", r"\[")):
         companion_config(str(path))

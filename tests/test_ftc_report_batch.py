@@ -30,3 +30,14 @@ def test_batched_flights_come_back_in_the_order_asked_per_vehicle():
     assert not np.array_equal(flown[0].truth["x"], flown[1].truth["x"])  # each vehicle its own seed
     np.testing.assert_array_equal(flown[0].truth["gamma1"][-1], 0.2)
     np.testing.assert_array_equal(flown[2].truth["gamma2"][-1], 0.2)
+
+
+def test_report_fac_flies_the_companions_asked_beside_the_baseline(capsys):
+    from qfc.cli import main
+
+    assert main(["report", "fac", "--seeds", "1", "--duration", "6", "--companions", "sequential", "baseline",
+                 "--no-plots"]) == 0
+    rows = [line.split()[0] for line in capsys.readouterr().out.splitlines()
+            if line.split() and line.split()[0] in ("baseline", "fac", "default", "sequential")
+            and len(line.split()) >= 10]
+    assert rows == ["baseline", "sequential"]  # the baseline once, first; no default companion list

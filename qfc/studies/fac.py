@@ -209,16 +209,21 @@ def run_report_fac(args) -> int:
     seeds = list(range(args.seed0, args.seed0 + args.seeds))
     jobs = max(1, args.jobs)
     draws: list[int | None] = list(args.vehicles) if args.vehicles else [None]
+    # The baseline always flies: the ratios and the sweep's comparison are against it.
+    chosen = tuple(dict.fromkeys(c for c in args.companions or () if c != "baseline"))
+    table_companions = ("baseline", *chosen) if chosen else TABLE8_COMPANIONS
+    sweep_companions = ("baseline", *chosen) if chosen else SWEEP_COMPANIONS
     if not args.sweep_only:
         per_vehicle = {}
         for draw in draws:
-            results = table8(seeds, jobs, duration=args.duration, single=args.single, draw=draw, profile=args.profile)
+            results = table8(seeds, jobs, table_companions, duration=args.duration, single=args.single, draw=draw,
+                             profile=args.profile)
             per_vehicle[draw] = results
             print()
             print(format_table8(results, _title("Table 8: fac_table8", draw, args.profile)))
             print(events_text({c: recs[0] for c, recs in results.items()}))
         if len(draws) > 1:
-            pooled = {c: [r for res in per_vehicle.values() for r in res[c]] for c in TABLE8_COMPANIONS}
+            pooled = {c: [r for res in per_vehicle.values() for r in res[c]] for c in table_companions}
             print()
             print(format_table8(pooled, _title(f"Table 8 over vehicles {_draw_list(draws)}", None, args.profile)))
         if not args.no_plots:
@@ -228,7 +233,8 @@ def run_report_fac(args) -> int:
         rotors = tuple(args.rotors)
         sizes = tuple(args.loe) if args.loe else SWEEP_LOE
         for draw in draws:
-            res = sweep(seeds, jobs, rotors, sizes, single=args.single, draw=draw, profile=args.profile)
+            res = sweep(seeds, jobs, rotors, sizes, sweep_companions, single=args.single, draw=draw,
+                        profile=args.profile)
             print()
             if draw is not None or args.profile:
                 print(_title("vehicle", draw, args.profile))
@@ -279,6 +285,9 @@ def add_fac_parser(sub) -> None:
                    help="drawn vehicles to fly every case on, e.g. 1-5 or 1,3 (docs/realism.md; default: the "
                         "scenario's vehicle)")
     q.add_argument("--profile", help="plant profile instead of the scenario's (configs/sitl/NAME.toml, e.g. lab)")
+    q.add_argument("--companions", nargs="+", metavar="CONFIG",
+                   help="companion configs to fly beside the baseline (configs/companion/NAME.toml or a path; "
+                        "default: fac default for Table 8, default for the sweep), e.g. default sequential")
 
 
 def _draws(text: str) -> list[int]:

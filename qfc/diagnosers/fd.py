@@ -60,7 +60,7 @@ from qfc.diagnosers.isolation import (
     sigma_kernel,
     worst_case,
 )
-from qfc.diagnosers.reduced_ftsmo import ReducedFTSMO, _zeta_into
+from qfc.diagnosers.reduced_ftsmo import GapBridge, ReducedFTSMO, _zeta_into
 from qfc.diagnosers.testfunction import MovingAverage, Persistence, Trend, average_step, persistence_step, trend_step
 from qfc.jit import kernel
 from qfc.messages import Diagnosis, Measurement, StateEstimate
@@ -244,9 +244,7 @@ class ResidualMonitor:
         self.first_t: float | None = None  # sim time of the first pose seen: start_time counts from it
         self.dt_nominal = dt
         self.bridge_gaps = settings.get("bridge_gaps", 0.0)
-        self.last_t: float | None = None
-        self._reacquire_samples = 0  # a restart asked for by the loop, done (or bridged) at the next step
-        self._gap = dt  # time since the previous pose
+        self.gaps = GapBridge(self.observer, dt, self.bridge_gaps)
 
     @classmethod
     def from_config(cls, s: Section, params: QBall2Params, n: int, dt: float) -> ResidualMonitor:
@@ -255,26 +253,12 @@ class ResidualMonitor:
     def reacquire(self, samples: int) -> None:
         """After a gap in the poses: the residual observer starts again from the measurements, its residuals
         (38) held over the window (qfc.observers.reacquire); with ``bridge_gaps`` a gap up to that long is
-        bridged by the model instead (decided at the next step, which knows the gap)."""
-        if self.bridge_gaps > 0.0:
-            self._reacquire_samples = samples
-        else:
-            self.observer.hosm.reacquire(samples)
+        bridged by the model instead (decided at the next step, which knows the gap: :class:`GapBridge`)."""
+        self.gaps.reacquire(samples)
 
     def _observe(self, meas: Measurement, thrust: np.ndarray, dt: float) -> np.ndarray:
         """One step of the residual observer (37) on this pose: chi3 (38), (N, 4)."""
-        gap = dt if self.last_t is None else meas.t - self.last_t
-        self.last_t = meas.t
-        self._gap = gap
-        step = self.dt_nominal
-        if self.bridge_gaps > 0.0:
-            if self._reacquire_samples and gap > self.bridge_gaps:
-                self.observer.hosm.reacquire(self._reacquire_samples)
-            elif 1.5 * step < gap <= self.bridge_gaps:
-                self.observer.predict(gap - step, thrust, step)
-                dt = step
-            self._reacquire_samples = 0
-        return self.observer.step(meas.position, meas.eta1, thrust, dt).copy()
+        return self.gaps.step(meas.position, meas.eta1, thrust, meas.t, dt)[0]
 
     def _trimmed(self, meas: Measurement, thrust: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, float]:
         """The residuals (38) of this tick and the thrusts, of the trimmed model once the trim is learnt, and the
@@ -368,8 +352,8 @@ class FaultDiagnoser(ResidualMonitor):
         average, thrust_average, trend = self.residual_average, self.thrust_average, self._trend_state
         # The persistence rule counts time: a pose after a gap the observer bridged counts the gap's periods
         # (testfunction.py), so 100 samples stay 0.2 s on a link that drops frames.
-        bridged = self.bridge_gaps > 0.0 and self._gap <= self.bridge_gaps
-        periods = max(1, int(round(self._gap / self.dt_nominal))) if bridged else 1
+        bridged = self.bridge_gaps > 0.0 and self.gaps.gap <= self.bridge_gaps
+        periods = max(1, int(round(self.gaps.gap / self.dt_nominal))) if bridged else 1
         _diagnose(chi3, thrust, np.ascontiguousarray(meas.eta1, dtype=float), active, periods, self._constants,
                   self.isolation_test == "worst_case", trend is not self._no_trend, self.min_thrust,
                   self.model_uncertainty, self.centre_identification, average.buffer, average.total,

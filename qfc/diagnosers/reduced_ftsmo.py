@@ -123,3 +123,45 @@ class ReducedFTSMO:
     @property
     def residuals(self) -> np.ndarray:
         return self.hosm.z3
+
+
+class GapBridge:
+    """A diagnoser's residual observer (37) across gaps in the poses (a link that drops frames).
+
+    With ``bridge_gaps`` > 0 a gap up to that long is bridged by the model (:meth:`ReducedFTSMO.predict`) and the
+    next pose corrects as after one period; the restart the loop asks for after a gap of more than GAP_PERIODS
+    (:meth:`reacquire`) is done at the next pose only if the gap was longer than ``bridge_gaps``. With 0 the
+    restart is done at once and a gap is one step of (37). ``gap``: the time since the previous pose."""
+
+    def __init__(self, observer: ReducedFTSMO, dt: float, bridge_gaps: float):
+        self.observer = observer
+        self.dt = dt
+        self.bridge_gaps = bridge_gaps
+        self.last_t: float | None = None
+        self.gap = dt
+        self._pending = 0  # samples of a restart asked for by the loop, done (or bridged) at the next pose
+
+    def reacquire(self, samples: int) -> bool:
+        """The loop saw a long gap: restart the observer now (True) or, bridging, decide at the next pose."""
+        if self.bridge_gaps > 0.0:
+            self._pending = samples
+            return False
+        self.observer.hosm.reacquire(samples)
+        return True
+
+    def step(self, position: np.ndarray, eta1: np.ndarray, thrust: np.ndarray, t: float,
+             dt: float) -> tuple[np.ndarray, bool]:
+        """chi3 (38) of the pose at sim time t (a copy), and whether the observer restarted before it."""
+        gap = dt if self.last_t is None else t - self.last_t
+        self.last_t = t
+        self.gap = gap
+        restarted = False
+        if self.bridge_gaps > 0.0:
+            if self._pending and gap > self.bridge_gaps:
+                self.observer.hosm.reacquire(self._pending)
+                restarted = True
+            elif 1.5 * self.dt < gap <= self.bridge_gaps:
+                self.observer.predict(gap - self.dt, thrust, self.dt)  # the model over the gap, then one period
+                dt = self.dt
+            self._pending = 0
+        return self.observer.step(position, eta1, thrust, dt).copy(), restarted

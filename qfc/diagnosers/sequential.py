@@ -94,7 +94,7 @@ from typing import Any
 import numpy as np
 
 from qfc.config import ConfigError, Section
-from qfc.diagnosers.reduced_ftsmo import ReducedFTSMO
+from qfc.diagnosers.reduced_ftsmo import GapBridge, ReducedFTSMO
 from qfc.messages import Diagnosis, Measurement, StateEstimate
 from qfc.model import QBall2Params, mixer_matrix
 from qfc.observers.hosm import DISCRETIZATIONS, LEVANT_RECURSIVE
@@ -184,10 +184,8 @@ class SequentialDiagnoser:
         self.D = int(round(st["residual_delay"] / dt))  # dead time, ticks
         self.search = int(round(st["onset_search"] / dt))
         self.hold_ticks = int(round(st["release_hold"] / dt))
-        self.bridge_gaps = st["bridge_gaps"]
+        self.gaps = GapBridge(self.observer, dt, st["bridge_gaps"])
         self.drift_gain = 0.0 if st["drift_time"] <= 0 else 1.0 - math.exp(-dt / st["drift_time"])
-        self._reacquire_samples = 0  # a restart asked for by the loop, done (or bridged) at the next step
-        self._last_t: float | None = None  # sim time of the previous pose
         self.reset_all()
 
     @classmethod
@@ -238,12 +236,10 @@ class SequentialDiagnoser:
     def reacquire(self, samples: int) -> None:
         """After a gap in the poses: the residual observer restarts from the measurements and every vehicle
         settles again as after a take-off (qfc.observers.reacquire); with ``bridge_gaps`` a gap up to that long is
-        bridged by the residual observer's model instead (decided at the next step, which knows the gap)."""
-        if self.bridge_gaps > 0.0:
-            self._reacquire_samples = samples
-            return
-        self.observer.hosm.reacquire(samples)
-        self._reset(np.ones(self.n, dtype=bool))
+        bridged by the residual observer's model instead (decided at the next step, which knows the gap:
+        :class:`GapBridge`)."""
+        if self.gaps.reacquire(samples):
+            self._reset(np.ones(self.n, dtype=bool))
 
     # --- one tick ------------------------------------------------------------------------------------------
     def signatures(self, eta1: np.ndarray) -> np.ndarray:
@@ -257,18 +253,9 @@ class SequentialDiagnoser:
         """One tick: the residuals (38) of the reduced FT-SMO (37) on this pose, then :meth:`decide`."""
         T = np.ascontiguousarray(expected_thrust, dtype=float)
         eta1 = np.ascontiguousarray(meas.eta1, dtype=float)
-        step = dt
-        if self.bridge_gaps > 0.0:
-            gap = dt if self._last_t is None else meas.t - self._last_t
-            if self._reacquire_samples and gap > self.bridge_gaps:
-                self.observer.hosm.reacquire(self._reacquire_samples)
-                self._reset(np.ones(self.n, dtype=bool))
-            elif 1.5 * self.dt < gap <= self.bridge_gaps:
-                self.observer.predict(gap - self.dt, T, self.dt)  # the model over the gap, then one period
-                step = self.dt
-            self._reacquire_samples = 0
-        self._last_t = meas.t
-        chi3 = self.observer.step(np.ascontiguousarray(meas.position, dtype=float), eta1, T, step).copy()
+        chi3, restarted = self.gaps.step(np.ascontiguousarray(meas.position, dtype=float), eta1, T, meas.t, dt)
+        if restarted:
+            self._reset(np.ones(self.n, dtype=bool))
         return self.decide(chi3, meas.position[:, 2], eta1, T, dt)
 
     def decide(self, chi3: np.ndarray, z: np.ndarray, eta1: np.ndarray, T: np.ndarray, dt: float) -> Diagnosis:
@@ -331,18 +318,18 @@ class SequentialDiagnoser:
         # An alarmed rotor's size in each fit A u {j} (N, j, i): where another rotor j has lost thrust too, the fit
         # over A alone moves the alarmed sizes (a partner on the same axis pulls them down), the fit A u {j} does
         # not. An alarmed loss seems to be ending for the test of j where it is low in the fit A u {j} ...
-        sized = f_sets / Tsafe[:, None, :]
-        low = (alarmed[:, None, :] & (sized < expect[:, None, :] - 0.5 * self.nu)).any(axis=2)  # (N, j)
         # ... and its release test reads its size in the fit with the most suspected other rotor free while one is
-        # suspected (S_j > 0), in the fit over A alone otherwise.
-        x_release = x
-        if self.alarms.any():
+        # suspected (S_j > 0), in the fit over A alone otherwise. (Nothing alarmed, the common tick: neither.)
+        low = np.zeros((self.n, 4), dtype=bool)  # (N, j)
+        if alarmed.any():
+            sized = f_sets / Tsafe[:, None, :]
+            low = (alarmed[:, None, :] & (sized < expect[:, None, :] - 0.5 * self.nu)).any(axis=2)
+            x_release = x
             others = np.where(self.alarms, 0.0, self.S)
             suspect = (others > 0.0).any(axis=1)
             if suspect.any():
                 j = np.argmax(others, axis=1)
                 x_release = np.where(suspect[:, None], sized[np.arange(self.n), j], x)
-        if alarmed.any():
             incr = (expect / var_eff) * (0.5 * expect - x_release)
             self.R = np.where(alarmed, np.maximum(0.0, self.R + incr), self.R)
             update = alarmed & (self.R <= 0.0)
@@ -357,8 +344,9 @@ class SequentialDiagnoser:
                 self.last_zero[released] = self.tick
 
         # 3. Detection and isolation: upward CUSUM on the rotors not alarmed.
-        # Tests wait while an alarmed loss may be ending (its release sum is up, or its x is below the level
-        # expected by more than nu / 2) and release_hold s after a release: the residuals are in transit then.
+        # Tests wait while an alarmed loss may be ending (its release sum is up; for the test of j, its size in the
+        # fit A u {j} is below the level expected by more than nu / 2: ``low``) and release_hold s after a release:
+        # the residuals are in transit then.
         waiting = (self.tick <= self.hold_until) | (self.R > 0.0).any(axis=1)
         free = run & ~self.alarms & ~waiting[:, None] & ~low
         # The alarmed losses' signatures are known to a relative model_uncertainty only (the yaw residual lags

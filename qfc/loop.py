@@ -76,6 +76,19 @@ RESEND_WINDOW = 3
 GAP_PERIODS = 10
 
 
+def tick_step(last_t: float | None, t: float, dt_nominal: float) -> tuple[float, bool]:
+    """The step of a tick at sim time t after the last one at ``last_t`` (None: the first tick, one period),
+    clamped to 1e-5 .. GAP_PERIODS periods, and whether it was longer: a gap in the poses, after which the
+    observer and the diagnosers reacquire (:func:`reacquire_samples`)."""
+    dt = dt_nominal if last_t is None else t - last_t
+    return min(max(dt, 1e-5), GAP_PERIODS * dt_nominal), dt > GAP_PERIODS * dt_nominal
+
+
+def reacquire_samples(dt_nominal: float) -> int:
+    """Samples over which a module restarted after a gap settles (qfc.observers.reacquire's window)."""
+    return max(1, int(round(REACQUIRE_WINDOW / dt_nominal)))
+
+
 def companion_data(name: str | Path, seen: tuple[str, ...] = ()) -> tuple[Path, dict[str, Any]]:
     """A companion file's tables, its ``[companion]`` head resolved: ``base`` names a companion config whose
     tables this one starts from, ``tables_from`` ({TABLE: CONFIG}) takes a table whole from another; a table the
@@ -217,18 +230,16 @@ class FlightStack:
         return int(self.saturated_by_vehicle.sum())
 
     def _advance(self, t: float) -> float:
-        """The step from the last tick to sim time t (clamped to 1e-5 .. GAP_PERIODS periods); t becomes the last
-        tick. A longer step is a gap in the poses (``self.gap``)."""
-        dt = self.dt_nominal if self.last_t is None else t - self.last_t
-        self.gap = dt > GAP_PERIODS * self.dt_nominal
-        dt = min(max(dt, 1e-5), GAP_PERIODS * self.dt_nominal)
+        """The step from the last tick to sim time t (:func:`tick_step`); t becomes the last tick. A longer step
+        is a gap in the poses (``self.gap``)."""
+        dt, self.gap = tick_step(self.last_t, t, self.dt_nominal)
         self.last_t = t
         return dt
 
     def _reacquire(self) -> None:
         """After a gap in the poses (this process was stopped) the observer and the diagnosers start again from
         the measurements instead of integrating a stale state across it (qfc.observers.reacquire)."""
-        samples = max(1, int(round(REACQUIRE_WINDOW / self.dt_nominal)))
+        samples = reacquire_samples(self.dt_nominal)
         for module in (self.observer, self.diagnoser, self.fault_estimator):
             if module is not None and hasattr(module, "reacquire"):
                 module.reacquire(samples)

@@ -290,7 +290,7 @@ def test_a_bridged_pose_gap_keeps_the_statistics():
 
 def test_a_replay_over_a_lossy_link_is_the_in_loop_diagnosis(tmp_path):
     # The lab profile's link drops frames: a recording keeps a row per delivered pose and the replay
-    # (qfc.studies.fd_sequential.replay_gaps) steps the diagnoser as the loop does (the time since the last tick,
+    # (qfc.studies.fd_sequential.replay_batch) steps the diagnoser as the loop does (the time since the last tick,
     # clamped, a reacquire after a long gap). Its alarms are the ones of the same diagnoser flown in the loop.
     from pathlib import Path
 

@@ -75,55 +75,24 @@ def replay(diag: SequentialDiagnoser, inputs: np.ndarray, bandwidth: float, dt: 
     return out
 
 
-def replay_gaps(diag: Any, rec: dict[str, Any]) -> dict[str, np.ndarray]:
-    """Run a one-vehicle diagnoser ``diag`` (the thesis's or the sequential) over one recording whose ticks are not
-    evenly spaced (a link that drops frames: a tick per delivered pose), as the loop runs it
-    (qfc.loop.FlightStack.step): the step is the time since the last tick, clamped to GAP_PERIODS periods, and a
-    longer gap asks the diagnoser to reacquire first; the companion's rotor model steps one period per tick.
-    :func:`replay_batch`'s columns."""
-    from qfc.actuators import RotorModel
-    from qfc.loop import GAP_PERIODS, REACQUIRE_WINDOW
-
-    dt, inp = rec["dt"], rec["inputs"]
-    model = RotorModel(1, rec["bandwidth"])
-    seq = isinstance(diag, SequentialDiagnoser)
-    K = len(inp)
-    out = {k: np.zeros((K, 4)) for k in ("residuals", "filtered", "fault_estimate", "loe_estimate")
-           + (("S", "x", "var", "interval") if seq else ())}
-    out["alarms"] = np.zeros((K, 4), dtype=bool)
-    out["detected"] = np.zeros(K, dtype=bool)
-    out["active"] = np.zeros(K, dtype=bool)
-    samples = max(1, int(round(REACQUIRE_WINDOW / dt)))
-    last_t: float | None = None
-    for k in range(K):
-        row = inp[k]
-        t = float(row[0])
-        step = dt if last_t is None else t - last_t
-        last_t = t
-        if step > GAP_PERIODS * dt and hasattr(diag, "reacquire"):
-            diag.reacquire(samples)
-        step = min(max(step, 1e-5), GAP_PERIODS * dt)
-        d = diag.step(Measurement(t, row[None, 1:4], row[None, 4:7]), None, model.thrust.copy(), step)
-        model.step(row[None, 7:11], dt)
-        out["residuals"][k], out["filtered"][k] = d.residuals[0], d.filtered[0]
-        out["fault_estimate"][k], out["loe_estimate"][k] = d.fault_estimate[0], d.loe_estimate[0]
-        out["alarms"][k], out["detected"][k] = d.alarms[0], d.detected[0]
-        if seq:
-            out["S"][k], out["x"][k], out["var"][k] = diag.statistic[0], diag.x_last[0], diag.var_last[0]
-            out["interval"][k], out["active"][k] = d.loe_interval[0], diag.active[0]
-    return out
-
-
 def replay_batch(diag: Any, recs: list[dict[str, Any]]) -> list[dict[str, np.ndarray]]:
     """Run one N-vehicle diagnoser ``diag`` (N = len(recs); the thesis's or the sequential) over N recordings at
     once, vehicle j on recording j (:func:`replay`'s columns, per recording; a shorter recording is padded with
     its last row, which is cut off again). The diagnosers are vectorised over the vehicle axis, so this is the
-    replay of each recording alone up to the last bits of the batched kernels (einsum, solve)."""
+    replay of each recording alone up to the last bits of the batched kernels (einsum, solve).
+
+    A recording whose ticks are not evenly spaced (``gaps``: a link that drops frames, a tick per delivered pose)
+    is replayed alone, as the loop steps it (qfc.loop.tick_step: the time since the last tick, clamped, and a
+    reacquire after a longer gap); the companion's rotor model steps one period per tick either way."""
     from qfc.actuators import RotorModel
+    from qfc.loop import reacquire_samples, tick_step
 
     dt, bandwidth = recs[0]["dt"], recs[0]["bandwidth"]
     if any(r["dt"] != dt or r["bandwidth"] != bandwidth for r in recs):
         raise ValueError("replay_batch: the recordings have different periods or rotor models")
+    gaps = any(r["gaps"] for r in recs)
+    if gaps and len(recs) > 1:
+        raise ValueError("replay_batch: a recording with gaps in its ticks is replayed alone")
     lengths = [len(r["inputs"]) for r in recs]
     K, N = max(lengths), len(recs)
     inp = np.empty((K, N, recs[0]["inputs"].shape[1]))
@@ -139,9 +108,16 @@ def replay_batch(diag: Any, recs: list[dict[str, Any]]) -> list[dict[str, np.nda
     out["alarms"] = np.zeros((K, N, 4), dtype=bool)
     out["detected"] = np.zeros((K, N), dtype=bool)
     out["active"] = np.zeros((K, N), dtype=bool)
+    last_t: float | None = None
     for k in range(K):
         row = inp[k]
-        d = diag.step(Measurement(float(row[0, 0]), row[:, 1:4], row[:, 4:7]), None, model.thrust.copy(), dt)
+        t, step = float(row[0, 0]), dt
+        if gaps:
+            step, long_gap = tick_step(last_t, t, dt)
+            if long_gap and hasattr(diag, "reacquire"):
+                diag.reacquire(reacquire_samples(dt))
+            last_t = t
+        d = diag.step(Measurement(t, row[:, 1:4], row[:, 4:7]), None, model.thrust.copy(), step)
         model.step(row[:, 7:11], dt)
         out["residuals"][k], out["filtered"][k] = d.residuals, d.filtered
         out["fault_estimate"][k], out["loe_estimate"][k] = d.fault_estimate, d.loe_estimate
@@ -156,17 +132,22 @@ def _batches(recs: list[dict[str, Any]], size: int = 25) -> list[list[dict[str, 
     return [recs[i: i + size] for i in range(0, len(recs), size)]
 
 
+def _replay_all(recs: list[dict[str, Any]], build: Any, size: int = 25) -> list[dict[str, np.ndarray]]:
+    """:func:`replay_batch` of the diagnoser ``build(n, dt)`` over ``recs``, in their order: the evenly spaced
+    ones ``size`` at a time, each one with gaps alone."""
+    outs: list[dict[str, np.ndarray]] = []
+    for group in _batches([r for r in recs if not r["gaps"]], size):
+        outs += replay_batch(build(len(group), group[0]["dt"]), group)
+    even = iter(outs)
+    return [replay_batch(build(1, r["dt"]), [r])[0] if r["gaps"] else next(even) for r in recs]
+
+
 def replay_sequential_batch(recs: list[dict[str, Any]], settings: dict[str, Any],
                             size: int = 25) -> list[dict[str, np.ndarray]]:
     """:func:`replay_batch` of the sequential diagnoser with ``settings``, ``size`` recordings at a time."""
     from qfc.model import load_vehicle
 
-    outs: list[dict[str, np.ndarray]] = []
-    for group in _batches([r for r in recs if not r["gaps"]], size):
-        outs += replay_batch(SequentialDiagnoser(load_vehicle(), len(group), group[0]["dt"], settings), group)
-    even = iter(outs)  # the recordings with gaps one by one, in their places
-    return [replay_gaps(SequentialDiagnoser(load_vehicle(), 1, r["dt"], settings), r) if r["gaps"] else next(even)
-            for r in recs]
+    return _replay_all(recs, lambda n, dt: SequentialDiagnoser(load_vehicle(), n, dt, settings), size)
 
 
 def calibrate(recordings: list[dict[str, Any]], settings: dict[str, Any], margin: float = 0.5,
@@ -359,12 +340,8 @@ def thesis_flights(recs: list[dict[str, Any]], size: int = 25, scenario: str = T
     table = scenario_companion(scenario)["diagnoser"]
     settings = fd_settings(Section(table, scenario, ("diagnoser",)))
     cal = load_calibration(table["bounds"], scenario)
-    outs: list[dict[str, np.ndarray]] = []
-    for group in _batches([r for r in recs if not r["gaps"]], size):
-        outs += replay_batch(FaultDiagnoser(load_vehicle(), len(group), group[0]["dt"], settings, cal), group)
-    even = iter(outs)
-    return [_as_flight(r, replay_gaps(FaultDiagnoser(load_vehicle(), 1, r["dt"], settings, cal), r) if r["gaps"]
-                       else next(even)) for r in recs]
+    outs = _replay_all(recs, lambda n, dt: FaultDiagnoser(load_vehicle(), n, dt, settings, cal), size)
+    return [_as_flight(r, o) for r, o in zip(recs, outs, strict=True)]
 
 
 def onset_metrics(f: Flight) -> list[dict[str, Any]]:
@@ -549,8 +526,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--single", action="store_true", help="one in-process flight per seed (qfc.sim.simulate) "
                    "instead of one batch flight of all seeds")
     r.add_argument("--duration", type=float, default=None)
-    r.add_argument("--vehicles", default=None, help="drawn vehicles ([plant] vehicle_draw), e.g. 1-10 or 3,5: one "
-                   "in-process flight per vehicle, seeds --seed0 on (--seeds is ignored)")
+    r.add_argument("--vehicles", type=vehicle_list, default=None,
+                   help="drawn vehicles ([plant] vehicle_draw), e.g. 1-10 or 3,5: one in-process flight per vehicle, "
+                   "seeds --seed0 on (--seeds is ignored)")
     c = sub.add_parser("calibrate")
     c.add_argument("folders", type=Path, nargs="+")
     c.add_argument("--margin", type=float, default=0.5)
@@ -575,12 +553,10 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     if a.cmd == "record":
         a.out.mkdir(parents=True, exist_ok=True)
-        vehicles: list[int | None] = [None] * a.seeds
-        if a.vehicles:
-            vehicles = list(vehicle_list(a.vehicles))
+        vehicles: list[int | None] = list(a.vehicles) if a.vehicles else [None] * a.seeds
         seeds = list(range(a.seed0, a.seed0 + len(vehicles)))
         print(f"recording {a.scenario}, seeds {seeds[0]}..{seeds[-1]}"
-              + (f", vehicles {a.vehicles}" if a.vehicles else "") + f" -> {a.out}", flush=True)
+              + (f", vehicles {', '.join(map(str, a.vehicles))}" if a.vehicles else "") + f" -> {a.out}", flush=True)
         if not a.single and not a.vehicles:
             for line in record_batch(a.scenario, seeds, a.out, a.duration):
                 print(f"  {line}", flush=True)

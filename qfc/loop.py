@@ -107,19 +107,27 @@ def companion_data(name: str | Path, seen: tuple[str, ...] = ()) -> tuple[Path, 
     sec.check_known({"base", "tables_from"})
     out: dict[str, Any] = {}
     if "base" in head:
-        out = dict(companion_data(sec.string("base"), seen + (str(path),))[1])
+        out = dict(companion_data(_referred(path, "base", sec.string("base")), seen + (str(path),))[1])
     sources = head.get("tables_from", {})
     if not isinstance(sources, dict):
         raise ConfigError(f"{path} [companion] tables_from: a table {{TABLE = \"CONFIG\"}}, got {sources!r}")
     for table, source in sources.items():
         if not isinstance(source, str) or not source:
             raise ConfigError(f"{path} [companion] tables_from.{table}: a companion config name, got {source!r}")
-        other = companion_data(source, seen + (str(path),))[1]
+        other = companion_data(_referred(path, f"tables_from.{table}", source), seen + (str(path),))[1]
         if not isinstance(other.get(table), dict):
             raise ConfigError(f"{path} [companion] tables_from.{table}: {source} has no [{table}] table")
         out[table] = other[table]
     out.update(data)
     return path, out
+
+
+def _referred(path: Path, key: str, name: str) -> Path:
+    """The file a ``[companion]`` key names; a missing one is reported with the file that asked for it."""
+    referred = resolve(name, "companion")
+    if not referred.is_file():
+        raise ConfigError(f"{path} [companion] {key} = {name!r}: no such config file ({referred})")
+    return referred
 
 
 def companion_config(

@@ -36,6 +36,8 @@ def test_a_written_table_replaces_the_bases_whole_and_overrides_still_merge(tmp_
     ('tables_from = { supervisor = 3 }', "a companion config name"),
     ('base = "SELF"', "a cycle"),
     ('companion = "default"', "must be a table"),
+    ('base = "no_such_companion"', "bad.toml [companion] base = 'no_such_companion': no such config file"),
+    ('tables_from = { diagnoser = "no_such" }', "bad.toml [companion] tables_from.diagnoser = 'no_such': no such"),
 ])
 def test_bad_heads_are_refused(tmp_path, head, message):
     path = tmp_path / "bad.toml"

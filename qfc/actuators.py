@@ -34,3 +34,12 @@ class RotorModel:
                 self._gain = (dt, float(1.0 - np.exp(-self.bandwidth * dt)))
             self.thrust = self.thrust + self._gain[1] * (command - self.thrust)
         return self.thrust
+
+    def reachable(self, horizon: float, t_max: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The thrusts (N, 4) the rotors can reach within ``horizon`` s from the present estimate, commanded
+        0 and ``t_max`` throughout: T e^(-omega_r h) and T + (1 - e^(-omega_r h)) (t_max - T); None for ideal
+        rotors (anything is reached at once)."""
+        if self.bandwidth <= 0 or horizon <= 0:
+            return None
+        a = float(np.exp(-self.bandwidth * horizon))
+        return self.thrust * a, self.thrust + (1.0 - a) * (t_max - self.thrust)

@@ -43,8 +43,10 @@ SATURATION = ("clip", "collective")
 
 @register("allocation", "inverse_mixer")
 class InverseMixer:
-    def __init__(self, params: QBall2Params, failed_rotor_thrust: float = 1.0, saturation: str = "clip"):
+    def __init__(self, params: QBall2Params, failed_rotor_thrust: float = 1.0, saturation: str = "clip",
+                 lag_horizon: float = 0.0):
         self.T_max = params.T_max
+        self.lag_horizon = lag_horizon
         self.M = mixer_matrix(params)
         self.M_inv = np.linalg.inv(self.M)
         self._MinvT = self.M_inv.T
@@ -56,21 +58,25 @@ class InverseMixer:
 
     @classmethod
     def from_config(cls, s: Section, params: QBall2Params, n: int, dt: float) -> InverseMixer:
-        s.check_known({"type", "failed_rotor_thrust", "saturation"})
+        s.check_known({"type", "failed_rotor_thrust", "saturation", "lag_horizon"})
         return cls(params, s.number("failed_rotor_thrust", 1.0, lo=0.0, hi=params.T_max),
-                   s.string("saturation", "clip", choices=SATURATION))
+                   s.string("saturation", "clip", choices=SATURATION), s.number("lag_horizon", 0.0, lo=0.0))
 
     def step(self, wrench: Wrench, effectiveness: np.ndarray | None = None,
-             failed_rotor: np.ndarray | None = None) -> RotorThrusts:
+             failed_rotor: np.ndarray | None = None,
+             reach: tuple[np.ndarray, np.ndarray] | None = None) -> RotorThrusts:
         """``effectiveness`` (N, 4) in (0, 1] and ``failed_rotor`` (N,) in 0..4 (0: none) come from the
-        supervisor; without them this is the plain inverse mixer."""
+        supervisor; without them this is the plain inverse mixer. ``reach`` (lo, hi), each (N, 4): the healthy
+        thrusts the rotors can reach within ``lag_horizon`` (:meth:`qfc.actuators.RotorModel.reachable`), used
+        with ``effectiveness`` on four rotors (:meth:`_within_reach`)."""
         if effectiveness is None and failed_rotor is None:
             return self._four(wrench.thrust, wrench.torque, None)
         n = len(wrench.thrust)
         e = np.ones((n, 4)) if effectiveness is None else np.clip(effectiveness, 1e-3, 1.0)
         failed = np.zeros(n, dtype=int) if failed_rotor is None else failed_rotor
         if not failed.any():
-            return self._four(wrench.thrust, wrench.torque, e)
+            out = self._four(wrench.thrust, wrench.torque, e)
+            return out if reach is None else self._within_reach(out, wrench.thrust, e, reach)
         thrust = np.empty((n, 4))
         saturated = np.zeros(n, dtype=bool)
         for r in np.unique(failed):
@@ -97,6 +103,34 @@ class InverseMixer:
             upper = self.T_max * effectiveness[rows]
             thrust[rows] = fit_collective(moments[rows], self._collective4, upper, u_z[rows]) / effectiveness[rows]
         return RotorThrusts(thrust, outside)
+
+    def _within_reach(self, out: RotorThrusts, u_z: np.ndarray, e: np.ndarray,
+                      reach: tuple[np.ndarray, np.ndarray]) -> RotorThrusts:
+        """Where the allocation asks a rotor for a delivered thrust its lag cannot reach within the horizon,
+        allocate again inside what each rotor can reach, e_i [lo_i, hi_i], by the collective rule (roll and
+        pitch first), and command the rotors held at a reach limit to that side's end (0 or T_max): they move
+        as fast as they can, and the others are set against what those will deliver, not against what the
+        instant model promised. The case it is for: a rotor that lost half its effectiveness, commanded
+        T_max at the first reaction, delivers its new maximum only after ~ 1 / omega_r; its partner on the
+        axis is kept as high as the instant model allows, and the pitch or roll the loss started keeps
+        building meanwhile."""
+        lo, hi = reach
+        delivered = out.thrust * e
+        lower, upper = e * lo, e * np.minimum(hi, self.T_max)
+        rows = np.flatnonzero(np.any((delivered > upper + 1e-9) | (delivered < lower - 1e-9), axis=1))
+        if rows.size == 0:
+            return out
+        moments = delivered[rows] - u_z[rows, None] * self._collective4[None, :]
+        fitted = fit_collective(moments, self._collective4, upper[rows], u_z[rows], lower[rows])
+        command = fitted / e[rows]
+        command = np.where(fitted >= upper[rows] - 1e-9, np.where(hi[rows] < self.T_max, self.T_max, command),
+                           command)
+        command = np.where(fitted <= lower[rows] + 1e-9, np.where(lo[rows] > 0.0, 0.0, command), command)
+        thrust = out.thrust.copy()
+        thrust[rows] = command
+        saturated = out.saturated.copy()
+        saturated[rows] = True
+        return RotorThrusts(thrust, saturated)
 
     def _three_rotor(self, rotor: int, u_z: np.ndarray, tau: np.ndarray, e: np.ndarray) -> RotorThrusts:
         """Rotor ``rotor`` given up: (u_z, tau_phi, tau_theta) on the other three, yaw free (61)-(62)."""
@@ -147,38 +181,43 @@ def _inverse_mixer(u_z, tau, e, M_inv, T_max, clip, thrust, outside, moments):  
             thrust[v, i] = delivered / e[v, i]
 
 
-def fit_collective(moments: np.ndarray, n_dir: np.ndarray, upper: np.ndarray, u_z: np.ndarray) -> np.ndarray:
-    """Thrusts moments + c n inside [0, upper] with c nearest u_z; where no c fits, the moments are scaled down
-    (bisection on the scale) until one does. Shapes (K, m), (m,), (K, m), (K,) -> (K, m)."""
-    lo, hi = _collective_interval(moments, n_dir, upper)
+def fit_collective(moments: np.ndarray, n_dir: np.ndarray, upper: np.ndarray, u_z: np.ndarray,
+                   lower: np.ndarray | None = None) -> np.ndarray:
+    """Thrusts moments + c n inside [lower, upper] (lower 0 if not given) with c nearest u_z; where no c fits,
+    the moments are scaled down (bisection on the scale) until one does. Shapes (K, m), (m,), (K, m), (K,)
+    -> (K, m). (With lower > 0 a scale may not exist even at 0; the last bisection point is taken then.)"""
+    if lower is None:
+        lower = np.zeros_like(upper)
+    lo, hi = _collective_interval(moments, n_dir, upper, lower)
     bad = lo > hi
     if np.any(bad):
         a_lo, a_hi = np.zeros(bad.sum()), np.ones(bad.sum())
         for _ in range(30):
             mid = 0.5 * (a_lo + a_hi)
-            l_, h_ = _collective_interval(mid[:, None] * moments[bad], n_dir, upper[bad])
+            l_, h_ = _collective_interval(mid[:, None] * moments[bad], n_dir, upper[bad], lower[bad])
             ok = l_ <= h_
             a_lo, a_hi = np.where(ok, mid, a_lo), np.where(ok, a_hi, mid)
         moments = moments.copy()
         moments[bad] *= a_lo[:, None]
-        lo, hi = _collective_interval(moments, n_dir, upper)
+        lo, hi = _collective_interval(moments, n_dir, upper, lower)
     c = np.minimum(np.maximum(u_z, lo), np.maximum(lo, hi))
-    return np.clip(moments + c[:, None] * n_dir[None, :], 0.0, upper)
+    return np.clip(moments + c[:, None] * n_dir[None, :], lower, upper)
 
 
-def _collective_interval(moments: np.ndarray, n_dir: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The collectives c with 0 <= moments + c n <= upper for every rotor, as [lo, hi] (lo > hi: none)."""
+def _collective_interval(moments: np.ndarray, n_dir: np.ndarray, upper: np.ndarray,
+                         lower: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The collectives c with lower <= moments + c n <= upper for every rotor, as [lo, hi] (lo > hi: none)."""
     lo = np.full(len(moments), -np.inf)
     hi = np.full(len(moments), np.inf)
     for j, nj in enumerate(n_dir):
         if nj > 1e-12:
-            lo = np.maximum(lo, -moments[:, j] / nj)
+            lo = np.maximum(lo, (lower[:, j] - moments[:, j]) / nj)
             hi = np.minimum(hi, (upper[:, j] - moments[:, j]) / nj)
         elif nj < -1e-12:
             lo = np.maximum(lo, (upper[:, j] - moments[:, j]) / nj)
-            hi = np.minimum(hi, -moments[:, j] / nj)
+            hi = np.minimum(hi, (lower[:, j] - moments[:, j]) / nj)
         else:  # the collective does not move this rotor: its moment share must fit by itself
-            out = (moments[:, j] < -1e-12) | (moments[:, j] > upper[:, j] + 1e-12)
+            out = (moments[:, j] < lower[:, j] - 1e-12) | (moments[:, j] > upper[:, j] + 1e-12)
             lo = np.where(out, np.inf, lo)
             hi = np.where(out, -np.inf, hi)
     return lo, hi

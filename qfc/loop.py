@@ -41,7 +41,7 @@ from qfc.model import QBall2Params, load_vehicle, mixer_matrix
 from qfc.observers.reacquire import REACQUIRE_WINDOW
 from qfc.pose_gate import HeldPose, PoseGate, Prediction, predict
 from qfc.realtime import LoopRuntime, LoopSettings
-from qfc.scenario import load_scenario
+from qfc.scenario import Scenario, load_scenario
 from qfc.supervisor.landing import trajectory_centre
 from qfc.timing import LatencyRecord, StageTimes
 from qfc.wire import mavlink as wire
@@ -138,6 +138,31 @@ def companion_config(
     return merge(data, overrides or {}), str(path)
 
 
+def scenario_companion(scn: Scenario, name: str | Path | None = None,
+                       overrides: dict[str, Any] | None = None) -> tuple[dict[str, Any], str]:
+    """The companion config ``name`` (default: the scenario's own) with the scenario's companion tables and then
+    ``overrides`` merged in, and its file's path. A scenario's table for a module (a table with a ``type``) is
+    written for its own companion's module: where the companion flown has another type there and the scenario's
+    table names none (``bounds`` of the thesis's diagnoser given to a sequential one), the table is left out, with
+    a note on stderr once per process."""
+    path, data = companion_data(name or scn.companion)
+    tables = dict(scn.companion_overrides)
+    if name is not None and resolve(name, "companion") != resolve(scn.companion, "companion"):
+        own = companion_data(scn.companion)[1]
+        for table, value in scn.companion_overrides.items():
+            mine, theirs = own.get(table), data.get(table)
+            if not (isinstance(value, dict) and "type" not in value and isinstance(mine, dict)
+                    and isinstance(theirs, dict)) or mine.get("type") == theirs.get("type"):
+                continue
+            del tables[table]
+            note = (f"scenario {scn.name}'s [{table}] is written for {scn.companion}'s {mine.get('type')}; "
+                    f"not applied to {Path(name).stem}'s {theirs.get('type')}")
+            if note not in _WARNED:
+                _WARNED.add(note)
+                print(f"qfc: note: {note}", file=sys.stderr, flush=True)
+    return merge(merge(data, tables), overrides or {}), str(path)
+
+
 def build_stack(scenario: str | None, config: str | None, trajectory: str | None) -> tuple[FlightStack, float | None]:
     """The companion a flight flies (one vehicle): the config named (else the scenario's, else default) with the
     scenario's companion overrides and ``trajectory`` as its trajectory type, on the vehicle file its [vehicle]
@@ -145,14 +170,14 @@ def build_stack(scenario: str | None, config: str | None, trajectory: str | None
     overrides: dict = {}
     name = config or "default"
     duration = None
+    if trajectory:
+        overrides = {"trajectory": {"type": trajectory}}
     if scenario:
         scn = load_scenario(scenario)
-        overrides = scn.companion_overrides
-        name = config or scn.companion
         duration = scn.duration
-    if trajectory:
-        overrides = {**overrides, "trajectory": {"type": trajectory}}
-    cfg, source = companion_config(name, overrides)
+        cfg, source = scenario_companion(scn, config, overrides)
+    else:
+        cfg, source = companion_config(name, overrides)
     if scenario:  # a bad key may come from either file: name both, as plant_config does
         source = f"{source} + {scn.source}"
     vehicle = load_vehicle(cfg.get("vehicle", {}).get("name", "qball2"))
@@ -349,7 +374,12 @@ class FlightStack:
         if sup is not None:
             torque = sup.constrain(torque)
         wrench = Wrench(att.thrust, torque)
-        rotors = self.allocation.step(wrench) if sup is None else sup.allocate(self.allocation, wrench, meas.t)
+        if sup is None:
+            rotors = self.allocation.step(wrench)
+        else:
+            horizon = getattr(self.allocation, "lag_horizon", 0.0)
+            reach = self.rotor_model.reachable(horizon, self.p.T_max) if horizon > 0 else None
+            rotors = sup.allocate(self.allocation, wrench, meas.t, reach)
         self.stages.mark("allocation")
         return wrench, rotors
 

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from qfc.config import Section, merge
-from qfc.loop import FlightStack, TickRecord, companion_config
+from qfc.loop import FlightStack, TickRecord, scenario_companion
 from qfc.messages import Measurement
 from qfc.model import load_vehicle
 from qfc.pose_gate import PoseGate, predict
@@ -39,7 +39,7 @@ def build(scenario: str | Scenario, seeds: Sequence[int] | None = None, duration
     extra = {"plant": {"duration": duration or scn.duration, "seed": int(seeds[0])}}
     cfg = plant_config(scn.profile, merge(merge(scn.plant_overrides, plant_overrides or {}), extra), scn.source)
     plant = Plant(cfg, seeds)
-    ccfg, src = companion_config(companion or scn.companion, merge(scn.companion_overrides, companion_overrides or {}))
+    ccfg, src = scenario_companion(scn, companion, companion_overrides)
     stack = FlightStack(ccfg, src, load_vehicle(ccfg.get("vehicle", {}).get("name", "qball2")), len(seeds), cfg.step)
     return plant, stack
 

@@ -45,3 +45,22 @@ def test_bad_heads_are_refused(tmp_path, head, message):
     path.write_text(text.replace("SELF", str(path)) + "\n")
     with pytest.raises(ConfigError, match=message.replace("[", r"\[")):
         companion_config(str(path))
+
+
+def test_a_scenarios_module_table_is_not_given_to_another_module_type(capsys, monkeypatch):
+    """ftc_nominal's [diagnoser] (bounds = "ftc") is written for the default companion's thesis diagnoser: flown
+    with the sequential companion it is left out (said on stderr), while its other tables still apply."""
+    import qfc.loop
+    from qfc.loop import scenario_companion
+    from qfc.scenario import load_scenario
+
+    monkeypatch.setattr(qfc.loop, "_WARNED", set())  # the note is said once per process
+    scn = load_scenario("ftc_nominal")
+    own, _ = scenario_companion(scn)
+    assert own["diagnoser"]["bounds"] == "ftc"
+    seq, _ = scenario_companion(scn, "sequential")
+    assert "bounds" not in seq["diagnoser"]
+    assert seq["diagnoser"] == companion_config("sequential")[0]["diagnoser"]
+    assert seq["actuators"]["rotor_bandwidth"] == 0.0  # the scenario's table for a module-less table applies
+    assert seq["fault_estimator"]["disturbance_sigma"] == own["fault_estimator"]["disturbance_sigma"]
+    assert "[diagnoser] is written for default's reduced_ftsmo" in capsys.readouterr().err

@@ -41,3 +41,12 @@ def test_report_fac_flies_the_companions_asked_beside_the_baseline(capsys):
             if line.split() and line.split()[0] in ("baseline", "fac", "default", "sequential")
             and len(line.split()) >= 10]
     assert rows == ["baseline", "sequential"]  # the baseline once, first; no default companion list
+
+
+def test_report_ftc_flies_each_case_with_each_companion_asked(capsys):
+    from qfc.cli import main
+
+    assert main(["report", "ftc", "--cases", "3", "--rotors", "2", "--profiles", "ideal", "--duration", "1",
+                 "--companions", "default", "sequential", "--no-plots"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("case 3 rotor 2 ideal")]
+    assert [row.split("[")[1].split("]")[0] for row in rows] == ["default", "sequential"]

@@ -468,7 +468,7 @@ def fly_chunk(chunk: Chunk, progress: Callable[[int], None] | None = None) -> li
     """Fly one chunk as a batch flight and score it: one row per flight (HEAD_COLUMNS, the axes,
     RESULT_COLUMNS). ``progress(vehicle_steps)`` now and then (in a pool's worker: its progress queue)."""
     from qfc import registry
-    from qfc.loop import companion_config
+    from qfc.loop import scenario_companion
     from qfc.scenario import load_scenario
     from qfc.studies.batch import fly_batch
 
@@ -488,7 +488,7 @@ def fly_chunk(chunk: Chunk, progress: Callable[[int], None] | None = None) -> li
     scn = load_scenario(chunk.scenario)
     first = chunk.flights[0]
     companion = chunk.companion or scn.companion
-    ccfg, src = companion_config(companion, merge(scn.companion_overrides, first.companion_overrides))
+    ccfg, src = scenario_companion(scn, chunk.companion, first.companion_overrides)
     trajectory = registry.build("trajectory", Section(ccfg, src).sub("trajectory"), 1)
     scorer = ChunkScorer(len(chunk.flights), trajectory, chunk.rms_from, progress, chunk.lost_tilt_deg)
     plant_overrides = _plant_overrides(chunk.flights)

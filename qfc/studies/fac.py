@@ -72,11 +72,11 @@ def format_table8(results: dict[str, list[FlightRecord]], title: str = "Table 8:
         vals = [mean_index(recs, a) for a in AXES]
         ratios = [mean_index(paired[c], a) / base[a] for a in AXES] if base else [float("nan")] * len(AXES)
         n_lost = sum(lost(r, 5.0) for r in recs)
-        lines.append(f"{c:<12}" + "".join(f"{v:>10.4f}" for v in vals) + "".join(f"{q:>10.2f}" for q in ratios)
+        lines.append(f"{label(c):<12}" + "".join(f"{v:>10.4f}" for v in vals) + "".join(f"{q:>10.2f}" for q in ratios)
                      + f"{n_lost:>6}")
     lines.append("per seed (mean RMS index of ||e_xi||, m; * lost):")
     for c, recs in results.items():
-        lines.append(f"  {c:<10}" + "".join(f"{mean_index([r], 'xi'):>9.4f}{'*' if lost(r, 5.0) else ' '}"
+        lines.append(f"  {label(c):<10}" + "".join(f"{mean_index([r], 'xi'):>9.4f}{'*' if lost(r, 5.0) else ' '}"
                                             for r in recs))
     lines.append(f"{'thesis FAC':<12}" + "".join(f"{v:>10.4f}" for v in THESIS_TABLE8["FAC"])
                  + "".join(f"{q:>10.2f}" for q in THESIS_RATIOS) + "   (hardware)")
@@ -132,8 +132,9 @@ def format_sweep(results: dict[tuple[str, int, float], list[FlightRecord]], onse
     lines = [f"Severity sweep: fac_sweep, one rotor's LOE from {onset:g} s, {n} seeds each; peak ||e_xi|| after the "
              "onset (worst seed, m; * above the bar), peak roll/pitch (deg), flights lost (tipped past 60 deg); "
              "react: onset to the first accommodation (worst seed, s)",
-             f"{'rotor':>5}{'LOE':>6}" + "".join(f"{c + ' peak':>16}{'tilt':>7}{'lost':>6}" for c in companions)
-             + f"{'react':>8}  per seed ({companions[-1]})"]
+             f"{'rotor':>5}{'LOE':>6}" + "".join(f"{label(c) + ' peak':>{_width(c)}}{'tilt':>7}{'lost':>6}"
+                                                 for c in companions)
+             + f"{'react':>8}  per seed ({label(companions[-1])})"]
     worst = {c: 0.0 for c in companions}
     over = {c: 0 for c in companions}
     for rotor, size in sorted({(k[1], k[2]) for k in results}):
@@ -142,14 +143,23 @@ def format_sweep(results: dict[tuple[str, int, float], list[FlightRecord]], onse
             peak, tilt, n_lost = peak_after(results[(c, rotor, size)], onset)
             worst[c] = max(worst[c], peak if not n_lost else np.inf)
             over[c] += bool(n_lost) or peak > bar
-            row += f"{peak:>15.3f}{'*' if peak > bar else ' '}{tilt:>7.1f}{n_lost:>6}"
+            row += f"{peak:>{_width(c) - 1}.3f}{'*' if peak > bar else ' '}{tilt:>7.1f}{n_lost:>6}"
         last = results[(companions[-1], rotor, size)]
         row += f"{reaction(last, onset):>8.3f}  " + " ".join(f"{peak_after([r], onset)[0]:.3f}" for r in last)
         lines.append(row)
-    lines.append("worst peak (inf: a flight lost): " + ", ".join(f"{c} {w:.3f} m" for c, w in worst.items()))
+    lines.append("worst peak (inf: a flight lost): " + ", ".join(f"{label(c)} {w:.3f} m" for c, w in worst.items()))
     lines.append(f"cases above {bar:g} m or with a flight lost: "
-                 + ", ".join(f"{c} {k} of {len(results) // len(companions)}" for c, k in over.items()))
+                 + ", ".join(f"{label(c)} {k} of {len(results) // len(companions)}" for c, k in over.items()))
     return "\n".join(lines)
+
+
+def label(companion: str) -> str:
+    """A companion's name in tables: the config's name, or a config file's stem."""
+    return Path(companion).stem if companion.endswith(".toml") else companion
+
+
+def _width(companion: str) -> int:
+    return max(16, len(label(companion)) + 6)
 
 
 def save_table8_figures(results: dict[str, list[FlightRecord]], folder: Path) -> list[Path]:
@@ -256,9 +266,9 @@ def events_text(first: dict[str, FlightRecord]) -> str:
     lines = ["Supervisor transitions (first seed):"]
     for c, r in first.items():
         if not r.events:
-            lines.append(f"  {c}: none" + (" (no supervisor)" if c == "baseline" else ""))
+            lines.append(f"  {label(c)}: none" + (" (no supervisor)" if c == "baseline" else ""))
         for t, _, mode, reason in r.events:
-            lines.append(f"  {c}: t={t:7.3f} s  {mode:<17} {reason}")
+            lines.append(f"  {label(c)}: t={t:7.3f} s  {mode:<17} {reason}")
     return "\n".join(lines)
 
 

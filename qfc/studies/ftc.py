@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from qfc.studies.fac import label as label_of
 from qfc.studies.flights import FlightRecord, FlightSpec, fly_specs
 from qfc.supervisor.modes import ROTOR_FAILURE
 
@@ -54,7 +55,9 @@ class Outcome:
 
 
 def spec_for(case: int, rotor: int, seed: int, realistic: bool, auto_land: bool = True,
-             duration: float | None = None, vehicle: str | None = None) -> FlightSpec:
+             duration: float | None = None, vehicle: str | None = None,
+             companion_name: str | None = None) -> FlightSpec:
+    """One flight of Case ``case``; ``companion_name``: the companion config (None: the scenario's)."""
     scenario = CASES[case] + ("_realistic" if realistic else "")
     plant: dict = {"faults": [{"rotor": rotor, "loe": 1.0, "at": FAILURE_TIME}],
                    "disturbances": {"sinusoid_mirror": rotor}}
@@ -63,8 +66,8 @@ def spec_for(case: int, rotor: int, seed: int, realistic: bool, auto_land: bool 
         plant["plant"] = {"vehicle": vehicle}
         companion["vehicle"] = {"name": vehicle}
     label = (f"case {case}{'' if auto_land else ' no auto-land'} rotor {rotor} {'realistic' if realistic else 'ideal'}"
-             + (f" {vehicle}" if vehicle else ""))
-    return FlightSpec(scenario, seed, None, companion, plant, duration, label)
+             + (f" {vehicle}" if vehicle else "") + (f" [{label_of(companion_name)}]" if companion_name else ""))
+    return FlightSpec(scenario, seed, companion_name, companion, plant, duration, label)
 
 
 def score(rec: FlightRecord, case: str, rotor: int, t_f: float = FAILURE_TIME) -> Outcome:
@@ -210,10 +213,12 @@ def run_report_ftc(args) -> int:
             seeds = list(range(args.seed0, args.seed0 + (args.seeds if realistic else 1)))
             for rotor in args.rotors:
                 for seed in seeds:
-                    specs.append(spec_for(case, rotor, seed, realistic, duration=args.duration, vehicle=args.vehicle))
-                    if case == 2 and not args.skip_no_landing:
-                        specs.append(spec_for(case, rotor, seed, realistic, auto_land=False, duration=args.duration,
-                                              vehicle=args.vehicle))
+                    for name in args.companions or [None]:
+                        specs.append(spec_for(case, rotor, seed, realistic, duration=args.duration,
+                                              vehicle=args.vehicle, companion_name=name))
+                        if case == 2 and not args.skip_no_landing:
+                            specs.append(spec_for(case, rotor, seed, realistic, auto_land=False,
+                                                  duration=args.duration, vehicle=args.vehicle, companion_name=name))
     flown = fly_specs(specs, max(1, args.jobs), args.single)
     outcomes = [score(r, r.spec.scenario, r.spec.plant_overrides["faults"][0]["rotor"]) for r in flown]
     print()
@@ -249,6 +254,9 @@ def add_ftc_parser(sub) -> None:
     q.add_argument("--vehicle", help="vehicle file for plant and companion (default: the scenario's qball2; "
                                      "qball2_t8, qball2_t15: T_max 8 or 15 N)")
     q.add_argument("--skip-no-landing", action="store_true", help="leave out Case 2 without automatic landing")
+    q.add_argument("--companions", nargs="+", metavar="CONFIG",
+                   help="companion configs to fly each case with (configs/companion/NAME.toml or a path; default: "
+                        "the scenarios' default), e.g. default sequential")
     q.add_argument("--out", type=Path, help="folder for the PNG figures (default runs/ftc-<time>)")
     q.add_argument("--no-plots", action="store_true", help="print the tables only")
     q.add_argument("--single", action="store_true", help="fly each flight in-process on its own (qfc.sim.simulate) "

@@ -102,10 +102,11 @@ def test_the_fast_estimators_running_baseline_is_the_windowed_mean(params):
 
 def test_qfc_bench_batch_prints_its_table():
     out = run_qfc(["bench", "batch", "--scenario", "hover", "--sizes", "1", "3", "--duration", "0.1", "--threads",
-                   "1", "2"], timeout=120)
+                   "1", "2", "--processes", "2"], timeout=120)
     assert out.returncode == 0, out.stderr
     rows = [ln.split() for ln in out.stdout.splitlines() if ln.strip() and ln.split()[0] in ("1", "3")]
-    # N, threads, steps, wall s, ms/step, us/vehicle-step, vehicle-steps/s (wall), per CPU s, x real time
-    assert [(r[0], r[1]) for r in rows] == [("1", "1"), ("3", "1"), ("3", "2")]  # no more threads than vehicles
-    assert all(int(r[2]) == 50 for r in rows)
-    assert all(float(r[6].replace(",", "")) > 0 and float(r[7].replace(",", "")) > 0 for r in rows)
+    # N, parts (count, thr | procs), steps, wall s, ms/step, us/vehicle-step, vehicle-steps/s, per CPU s, x real time
+    assert [tuple(r[:3]) for r in rows] == [("1", "1", "thr"), ("3", "1", "thr"), ("3", "2", "thr"),
+                                            ("3", "2", "procs")]  # no more parts than vehicles
+    assert all(int(r[3]) == 50 for r in rows)
+    assert all(float(r[7].replace(",", "")) > 0 and float(r[8].replace(",", "")) > 0 for r in rows)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from qfc.studies.batch import fly_batch
+from qfc.studies.batch import fly_batch, fly_batch_processes
 
 
 @pytest.mark.parametrize("threads", [2, 3])
@@ -21,6 +21,29 @@ def test_a_batch_in_threads_is_the_one_part_batch_bit_for_bit(threads):
         assert parts.truth[name].shape == column.shape
         assert np.array_equal(parts.truth[name], column, equal_nan=True), name
     assert np.abs(whole.truth["x"][:, 0] - whole.truth["x"][:, 1]).max() > 1e-5  # the vehicles differ
+
+
+def test_a_batch_in_processes_is_the_one_part_batch_bit_for_bit():
+    seeds = [1, 2, 5, 8, 13]
+    whole = fly_batch("helix47_gusts", seeds, duration=1.0)
+    parts = fly_batch_processes("helix47_gusts", seeds, 2, duration=1.0, keep_truth=True)
+    assert parts.steps == whole.steps and parts.cpu_s > 0 and parts.wall_s > 0
+    for name, column in whole.truth.items():
+        assert np.array_equal(parts.truth[name], column, equal_nan=True), name
+
+
+def test_a_failing_part_is_reported_and_no_child_is_left(monkeypatch):
+    import multiprocessing as mp
+
+    import qfc.studies.batch as batch
+
+    def broken(*args, **kwargs):
+        raise FloatingPointError("the part's flight broke")
+
+    monkeypatch.setattr(batch, "_fly_steps", broken)  # the forked children inherit it
+    with pytest.raises(RuntimeError, match="a part failed: FloatingPointError: the part's flight broke"):
+        fly_batch_processes("hover", [1, 2], 2, duration=0.1)
+    assert not mp.active_children()
 
 
 def test_threads_do_not_take_a_tap_or_a_lossy_link():

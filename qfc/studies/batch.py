@@ -14,7 +14,8 @@ own thread (the compiled kernels release the GIL: qfc.jit). Every kernel is a lo
 numbers for one vehicle do not depend on the others, so the rows are bit for bit those of the one-part flight
 (tests/test_batch_threads.py); only the wall time changes. A part's Python glue (about a quarter of a step)
 holds the GIL, so two threads can give at most about 1.6x on two free cores, and nothing on a loaded machine
-(docs/tuning/performance.md): the default is one.
+(docs/tuning/performance.md): the default is one. :func:`fly_batch_processes` flies the parts in forked
+processes instead, where the glue does not take turns (the rows are again those of the one-part flight).
 
 The truth is kept per tick only when asked (``keep_truth``: (steps, N, columns) floats, 0.26 MB per vehicle
 and second); campaigns score on the fly through ``on_tick``.
@@ -118,6 +119,77 @@ def fly_batch(scenario: str | Scenario, seeds: Sequence[int], duration: float | 
     if link_effects(plant.cfg):
         return _fly_lossy(plant, stack, seeds, keep_truth, on_tick)
     return _fly_steps(plant, stack, seeds, keep_truth, on_tick)
+
+
+def fly_batch_processes(scenario: str | Scenario, seeds: Sequence[int], processes: int,
+                        duration: float | None = None, companion: str | None = None,
+                        companion_overrides: dict[str, Any] | None = None,
+                        plant_overrides: dict[str, Any] | None = None, keep_truth: bool = False) -> BatchFlight:
+    """The batch in ``processes`` parts of consecutive seeds, each part flown in its own forked process at once:
+    the cores work on one batch without sharing a GIL (two threads at N = 1,000 spent more CPU per vehicle-step
+    than one: the parts' Python glue takes turns). Rows are those of the one-part flight (module docstring), the
+    truth (if kept) comes back through a pipe. Each part is built here before the fork (not timed); the parts
+    start together (a barrier) and ``wall_s`` spans the first part's start to the last part's end on the
+    system-wide monotonic clock; ``cpu_s`` is the parts' CPU time summed. ``stack`` and ``plant`` are part 0's as
+    built, not stepped (the steps happen in the children). Not over a link with effects, nor with on_tick."""
+    import multiprocessing as mp
+
+    seeds = [int(s) for s in seeds]
+    parts = max(1, min(int(processes), len(seeds)))
+    bounds = np.linspace(0, len(seeds), parts + 1).round().astype(int)
+    groups = [seeds[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    built = [build(scenario, group, duration, companion, companion_overrides, plant_overrides) for group in groups]
+    if link_effects(built[0][0].cfg):
+        raise ValueError("fly_batch_processes: a link with effects flies one stack per vehicle; use fly_batch")
+    ctx = mp.get_context("fork")
+    barrier = ctx.Barrier(parts)
+    pipes, children = [], []
+    for i in range(parts):
+        mine, theirs = ctx.Pipe(duplex=False)
+        child = ctx.Process(target=_fly_part_process, args=(built[i], groups[i], keep_truth, barrier, theirs),
+                            name=f"fly_batch-{i}", daemon=True)
+        child.start()
+        theirs.close()
+        pipes.append(mine)
+        children.append(child)
+    try:
+        results = []
+        for i, pipe in enumerate(pipes):
+            try:
+                results.append(pipe.recv())
+            except EOFError:
+                raise RuntimeError(f"fly_batch_processes: part {i} exited without a result "
+                                   f"(exit code {children[i].exitcode})") from None
+    finally:
+        for child in children:
+            child.join(timeout=10)
+            if child.is_alive():
+                child.kill()
+                child.join()
+    errors = [r for r in results if isinstance(r, str)]
+    if errors:
+        raise RuntimeError(f"fly_batch_processes: a part failed: {errors[0]}")
+    steps = results[0][0]
+    wall = max(r[2] for r in results) - min(r[1] for r in results)
+    cpu = sum(r[3] for r in results)
+    truth = None if not keep_truth else \
+        {name: np.concatenate([r[4][name] for r in results], axis=1) for name in COLUMNS}
+    plant, stack = built[0]
+    return BatchFlight(seeds, steps, wall, stack, plant, truth, [stack], cpu)
+
+
+def _fly_part_process(built: tuple[Plant, FlightStack], seeds: list[int], keep_truth: bool, barrier: Any,
+                      pipe: Any) -> None:
+    """One part of :func:`fly_batch_processes`, in its child: wait for the others, fly, send the timings."""
+    try:
+        barrier.wait(timeout=60)
+        start, cpu = time.monotonic(), time.process_time()
+        flight = _fly_steps(*built, seeds, keep_truth, None)
+        pipe.send((flight.steps, start, time.monotonic(), time.process_time() - cpu, flight.truth))
+    except Exception as err:  # the parent raises it with the part's message
+        pipe.send(f"{type(err).__name__}: {err}")
+    finally:
+        pipe.close()
 
 
 def _fly_steps(plant: Plant, stack: FlightStack, seeds: list[int], keep_truth: bool,

@@ -13,9 +13,10 @@ goal of 10x real time (5,000 steps/s).
 Each size flies the scenario's whole loop (plant, observer, diagnosers, supervisor, controllers, allocation;
 the codec left out) for ``--duration`` s of sim time with seeds 1..N, after one untimed short flight of the
 same size (imports, the estimators' setup), once per ``--threads`` count (qfc.studies.batch: the batch in that
-many parts at once, the same numbers). Two rates: per second of wall time (the goal's) and per second of the
-process's CPU time (every thread's; what a loaded machine leaves of the speed). ``--profile`` adds the functions
-that take the time at the largest size (cProfile, by own time; one thread).
+many parts at once, the same numbers) and once per ``--processes`` count (qfc.studies.batch.fly_batch_processes:
+the parts in forked processes started together; the same numbers again). Two rates: per second of wall time (the
+goal's) and per second of CPU time (every thread's or part's; what a loaded machine leaves of the speed).
+``--profile`` adds the functions that take the time at the largest size (cProfile, by own time; one thread).
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ import time
 from pathlib import Path
 
 from qfc.argtypes import COUNT, SECONDS
-from qfc.studies.batch import fly_batch
+from qfc.studies.batch import BatchFlight, fly_batch, fly_batch_processes
 
 GOAL_N, GOAL_RATE = 1000, 1_000_000  # issue 13: whole loop, vehicle-steps/s at N = 1,000
 GOAL_TICK_P99_US = 150.0  # issue 13: whole tick p99 with the diagnoser and telemetry on
@@ -58,6 +59,9 @@ def add_bench_parser(sub) -> None:
     q.add_argument("--duration", type=SECONDS, default=1.0, help="sim time per size in s (default 1)")
     q.add_argument("--threads", type=COUNT, nargs="+", default=None,
                    help="threads to fly each size in (default: 1 and the machine's cores)")
+    q.add_argument("--processes", type=COUNT, nargs="+", default=None,
+                   help="also fly each size in this many processes at once (default: the machine's cores, if "
+                        "more than 1)")
     q.add_argument("--profile", action="store_true", help="print where the time goes at the largest size")
     q = bsub.add_parser("loop", help="per-stage tick durations and missed deadlines of the real-time loop",
                         description=_paragraph("`qfc bench loop`"))
@@ -90,7 +94,8 @@ def run_bench(args) -> int:
     thread_counts = args.threads or sorted({1, cores})
     print(f"[bench] batch flights of {args.scenario}, {args.duration:g} s of sim time per size, seeds 1..N; "
           f"load {load:.2f} on {cores} cores", flush=True)
-    print(f"{'N':>7} {'threads':>7} {'steps':>6} {'wall s':>8} {'ms/step':>9} {'us/vehicle-step':>16} "
+    process_counts = args.processes if args.processes is not None else ([cores] if cores > 1 else [])
+    print(f"{'N':>7} {'parts':>9} {'steps':>6} {'wall s':>8} {'ms/step':>9} {'us/vehicle-step':>16} "
           f"{'vehicle-steps/s':>16} {'per CPU s':>12} {'x real time':>11}")
     rates: dict[int, float] = {}
     for n in args.sizes:
@@ -104,22 +109,31 @@ def run_bench(args) -> int:
             flight = fly_batch(args.scenario, seeds, duration=args.duration, keep_truth=False, threads=threads)
             if profile is not None:
                 profile.disable()
-            rate = flight.vehicle_steps_per_s
-            rates[n] = max(rates.get(n, 0.0), rate)
-            step_s = flight.wall_s / flight.steps
             used = max(1, len(flight.parts))  # no more threads than vehicles
-            print(f"{n:>7} {used:>7} {flight.steps:>6} {flight.wall_s:>8.2f} {step_s * 1e3:>9.3f} "
-                  f"{1e6 / rate:>16.2f} {rate:>16,.0f} {flight.vehicle_steps_per_cpu_s:>12,.0f} "
-                  f"{flight.plant.cfg.step / step_s:>11.2f}", flush=True)
+            rates[n] = max(rates.get(n, 0.0), _print_rate(n, f"{used} thr", flight))
             if profile is not None:
                 out = io.StringIO()
                 pstats.Stats(profile, stream=out).sort_stats("tottime").print_stats(25)
                 print(out.getvalue())
+        for processes in [p for p in process_counts if 1 < p <= n]:
+            fly_batch_processes(args.scenario, seeds, processes, duration=min(args.duration, 0.02))  # warm-up
+            flight = fly_batch_processes(args.scenario, seeds, processes, duration=args.duration)
+            rates[n] = max(rates.get(n, 0.0), _print_rate(n, f"{processes} procs", flight))
     if GOAL_N in rates:
         verdict = "met" if rates[GOAL_N] >= GOAL_RATE else f"not met ({GOAL_RATE / rates[GOAL_N]:.1f}x short)"
         print(f"[bench] goal >= {GOAL_RATE:,} vehicle-steps/s (wall) at N = {GOAL_N:,}: {verdict}")
     print(f"[bench] done at {time.strftime('%H:%M:%S')}; load {os.getloadavg()[0]:.2f}")
     return 0
+
+
+def _print_rate(n: int, parts: str, flight: BatchFlight) -> float:
+    """One row of the batch table; returns the wall-time rate."""
+    rate = flight.vehicle_steps_per_s
+    step_s = flight.wall_s / flight.steps
+    print(f"{n:>7} {parts:>9} {flight.steps:>6} {flight.wall_s:>8.2f} {step_s * 1e3:>9.3f} {1e6 / rate:>16.2f} "
+          f"{rate:>16,.0f} {flight.vehicle_steps_per_cpu_s:>12,.0f} {flight.plant.cfg.step / step_s:>11.2f}",
+          flush=True)
+    return rate
 
 
 def _free_tcp_port() -> int:

@@ -80,6 +80,9 @@ def add_bench_parser(sub) -> None:
     q.add_argument("--scenario", default="helix47_gusts", help="scenario to fly (default helix47_gusts)")
     q.add_argument("--duration", type=SECONDS, default=10.0, help="sim time in s (default 10)")
     q.add_argument("--config", help="companion config (default: the scenario's)")
+    q.add_argument("--cpus", type=int, nargs=2, metavar=("PLANT", "COMPANION"),
+                   help="pin the plant and the companion to these CPUs (qfc sitl --cpu, qfc fly --cpu; default: "
+                        "any)")
 
 
 def run_bench(args) -> int:
@@ -202,11 +205,17 @@ def run_lockstep_bench(args) -> int:
     scn = load_scenario(args.scenario)
     out = Path(tempfile.mkdtemp(prefix="qfc-bench-lockstep-"))
     common = ["--scenario", scn.source, "--duration", str(args.duration)]
-    fly = [*common, "--config", args.config] if args.config else common
+    fly = [*common, "--config", args.config] if args.config else list(common)
+    plant_args = list(common)
+    if args.cpus:
+        plant_args += ["--cpu", str(args.cpus[0])]
+        fly += ["--cpu", str(args.cpus[1])]
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    pinned = f"; plant on CPU {args.cpus[0]}, companion on CPU {args.cpus[1]}" if args.cpus else ""
     print(f"[bench] lockstep: {scn.name}, {args.duration:g} s of sim time; load {load:.2f} on {os.cpu_count()} "
-          "cores", flush=True)
-    plant, companion, wall = fly_pair(common, fly, out / "truth.csv", echo=False, timeout=args.duration * 100 + 120)
+          f"cores{pinned}", flush=True)
+    plant, companion, wall = fly_pair(plant_args, fly, out / "truth.csv", echo=False,
+                                      timeout=args.duration * 100 + 120)
     if plant.proc.returncode != 0 or companion.proc.returncode != 0:
         print(f"[bench] the flight failed: plant exited {plant.proc.returncode}, companion "
               f"{companion.proc.returncode}\n" + "\n".join(companion.lines[-15:]))

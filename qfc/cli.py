@@ -230,6 +230,9 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     q.add_argument("--vehicles", type=vehicle_list, metavar="LIST",
                    help="drawn vehicles to fly ([plant] vehicle_draw, e.g. 11-30): --seeds flights of each, every "
                         "flight its own seed from --seed0 on")
+    q.add_argument("--companion", metavar="CONFIG",
+                   help="companion config to fly (configs/companion/NAME.toml or a path; default: the scenario's); "
+                        "one with a [supervisor] acts on the diagnosis, e.g. sequential")
     p = sub.add_parser("campaign", help="a sweep of seeded batch flights -> one results row per flight",
                        description=(
         "Fly a campaign spec (configs/campaigns/, docs/campaigns.md): the Cartesian product of its sweep axes "
@@ -428,7 +431,7 @@ def cmd_report(args) -> int:
         from qfc.studies.fd_report import report_fd
 
         return report_fd(args.scenario, list(range(args.seed0, args.seed0 + args.seeds)), args.duration,
-                         args.jobs, None if args.no_plots else args.out or True, args.vehicles)
+                         args.jobs, None if args.no_plots else args.out or True, args.vehicles, args.companion)
     if args.report == "compare":
         from qfc.studies.compare import run_compare
 

@@ -142,21 +142,23 @@ def scenario_companion(scn: Scenario, name: str | Path | None = None,
                        overrides: dict[str, Any] | None = None) -> tuple[dict[str, Any], str]:
     """The companion config ``name`` (default: the scenario's own) with the scenario's companion tables and then
     ``overrides`` merged in, and its file's path. A scenario's table for a module (a table with a ``type``) is
-    written for its own companion's module: where the companion flown has another type there and the scenario's
-    table names none (``bounds`` of the thesis's diagnoser given to a sequential one), the table is left out, with
-    a note on stderr once per process."""
+    written for one module, the type it names or else its own companion's: where the companion flown has another
+    type there (``bounds`` of the thesis's diagnoser given to a sequential one), the table is left out, with a note
+    on stderr once per process."""
     path, data = companion_data(name or scn.companion)
     tables = dict(scn.companion_overrides)
     if name is not None and resolve(name, "companion") != resolve(scn.companion, "companion"):
         own = companion_data(scn.companion)[1]
         for table, value in scn.companion_overrides.items():
             mine, theirs = own.get(table), data.get(table)
-            if not (isinstance(value, dict) and "type" not in value and isinstance(mine, dict)
-                    and isinstance(theirs, dict)) or mine.get("type") == theirs.get("type"):
+            if not (isinstance(value, dict) and isinstance(theirs, dict) and "type" in theirs):
+                continue
+            written_for = value.get("type", mine.get("type") if isinstance(mine, dict) else None)
+            if written_for is None or written_for == theirs["type"]:
                 continue
             del tables[table]
-            note = (f"scenario {scn.name}'s [{table}] is written for {scn.companion}'s {mine.get('type')}; "
-                    f"not applied to {Path(name).stem}'s {theirs.get('type')}")
+            note = (f"scenario {scn.name}'s [{table}] is written for {written_for}; not applied to "
+                    f"{Path(name).stem}'s {theirs['type']}")
             if note not in _WARNED:
                 _WARNED.add(note)
                 print(f"qfc: note: {note}", file=sys.stderr, flush=True)

@@ -63,4 +63,12 @@ def test_a_scenarios_module_table_is_not_given_to_another_module_type(capsys, mo
     assert seq["diagnoser"] == companion_config("sequential")[0]["diagnoser"]
     assert seq["actuators"]["rotor_bandwidth"] == 0.0  # the scenario's table for a module-less table applies
     assert seq["fault_estimator"]["disturbance_sigma"] == own["fault_estimator"]["disturbance_sigma"]
-    assert "[diagnoser] is written for default's reduced_ftsmo" in capsys.readouterr().err
+    assert "[diagnoser] is written for reduced_ftsmo; not applied to sequential's sequential" in capsys.readouterr().err
+
+
+def test_report_fd_reads_the_settings_of_the_companion_it_flies():
+    from qfc.studies.fd_flights import diagnoser_settings, is_sequential
+
+    assert not is_sequential(diagnoser_settings("fd_nominal")[0])
+    settings, bounds = diagnoser_settings("fd_nominal", "sequential")
+    assert is_sequential(settings) and bounds == ""

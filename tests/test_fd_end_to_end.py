@@ -61,9 +61,9 @@ def test_diagnoser_refuses_bounds_calibrated_with_other_settings(params):
 
 
 def test_bounds_warn_when_the_companion_differs(params, capsys):
-    from qfc.studies.fd_flights import scenario_companion
+    from qfc.studies.fd_flights import companion_of
 
-    cfg = scenario_companion("fd_nominal")  # the companion helix47_gusts was calibrated with
+    cfg = companion_of("fd_nominal")  # the companion helix47_gusts was calibrated with
     assert FlightStack(cfg, "fd_nominal", params).warnings == []
     cfg["position_controller"] = dict(cfg["position_controller"], kp=[4.0, 4.0, 12.0])
     stack = FlightStack(cfg, "fd_nominal", params)

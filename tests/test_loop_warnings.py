@@ -5,11 +5,11 @@ from __future__ import annotations
 from qfc import loop
 from qfc.loop import FlightStack
 from qfc.model import load_vehicle
-from qfc.studies.fd_flights import scenario_companion
+from qfc.studies.fd_flights import companion_of
 
 
 def test_the_same_warning_is_printed_once(capsys):
-    cfg = scenario_companion("fd_nominal")
+    cfg = companion_of("fd_nominal")
     cfg["position_controller"] = dict(cfg["position_controller"], kp=[4.5, 4.5, 12.0])
     first = FlightStack(cfg, "fd_nominal", load_vehicle(), quiet=True)
     assert first.warnings and not loop._WARNED  # quiet: nothing printed

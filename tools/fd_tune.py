@@ -33,7 +33,7 @@ from qfc.config import ConfigError, Section
 from qfc.diagnosers.bounds import Calibration, check_settings, flatten, load_calibration, observed_extremes, widen
 from qfc.diagnosers.fd import FaultDiagnoser, ResidualMonitor, read_settings
 from qfc.model import load_vehicle
-from qfc.studies.fd_flights import Flight, recorded_ticks, replay_flight, scenario_companion
+from qfc.studies.fd_flights import Flight, companion_of, recorded_ticks, replay_flight
 from qfc.studies.fd_report import report_flights, settings_text
 
 TRUTH_KEYS = ("phi", "theta", "T_cmd1", "T_cmd2", "T_cmd3", "T_cmd4")
@@ -102,7 +102,7 @@ def calibrate_from(folder: Path, settings: dict[str, Any], margin: float, p) -> 
     seeds = [r["meta"]["seed"] for r in recs]
     return Calibration(widen(lo, hi, margin), lo, hi, margin, settings,
                        {"source": f"replay of {folder} (seeds {seeds[0]}..{seeds[-1]})"},
-                       flatten(scenario_companion(recs[0]["meta"]["scenario"])))
+                       flatten(companion_of(recs[0]["meta"]["scenario"])))
 
 
 def replay_one(rec: dict[str, Any], settings: dict[str, Any], cal: Calibration) -> Flight:
@@ -127,7 +127,7 @@ def parse_sets(items: list[str]) -> dict[str, Any]:
 def replay(args: argparse.Namespace) -> int:
     recs = load_recordings(args.folder)
     scenario = recs[0]["meta"]["scenario"]
-    table = dict(scenario_companion(scenario).get("diagnoser", {}), **parse_sets(args.set))
+    table = dict(companion_of(scenario).get("diagnoser", {}), **parse_sets(args.set))
     table["type"] = "reduced_ftsmo"
     bounds_name = table.pop("bounds", "")
     settings = read_settings(Section(table, f"{scenario} [diagnoser] with --set", ("diagnoser",)))

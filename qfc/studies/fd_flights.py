@@ -48,9 +48,11 @@ class Flight:
 
 
 def fly(scenario: str, seed: int, overrides: dict[str, Any] | None = None, duration: float | None = None,
-        plant_overrides: dict[str, Any] | None = None, vehicle: int | None = None) -> Flight:
+        plant_overrides: dict[str, Any] | None = None, vehicle: int | None = None,
+        companion: str | None = None) -> Flight:
     """One seeded flight; ``overrides`` change the companion config, ``plant_overrides`` the plant's; ``vehicle``
-    the plant's drawn vehicle ([plant] vehicle_draw; the companion keeps the nominal model)."""
+    the plant's drawn vehicle ([plant] vehicle_draw; the companion keeps the nominal model); ``companion`` the
+    companion config flown (default: the scenario's; qfc.loop.scenario_companion)."""
     from qfc.sim import simulate
 
     scn = load_scenario(scenario)
@@ -74,7 +76,8 @@ def fly(scenario: str, seed: int, overrides: dict[str, Any] | None = None, durat
         k += 1
 
     start = time.perf_counter()
-    truth, stack = simulate(scenario, overrides, plant_overrides, duration=duration, seed=seed, on_tick=tap)
+    truth, stack = simulate(scenario, overrides, plant_overrides, duration=duration, seed=seed, on_tick=tap,
+                            companion=companion)
     wall = time.perf_counter() - start
     if stack.diagnoser is None:
         raise ConfigError(f"{scn.source}: no [diagnoser] table: add one (type = \"reduced_ftsmo\")")
@@ -127,12 +130,13 @@ def _fly_star(args: tuple) -> Flight:
 
 def fly_seeds(scenario: str, seeds: list[int], overrides: dict[str, Any] | None = None, jobs: int = 1,
               duration: float | None = None, progress: bool = True,
-              vehicles: list[int] | None = None) -> list[Flight]:
-    """Seeded flights of ``scenario``; ``vehicles``: the drawn vehicle of each flight (as long as ``seeds``)."""
+              vehicles: list[int] | None = None, companion: str | None = None) -> list[Flight]:
+    """Seeded flights of ``scenario``; ``vehicles``: the drawn vehicle of each flight (as long as ``seeds``);
+    ``companion``: the companion config flown (default: the scenario's)."""
     if vehicles is not None and len(vehicles) != len(seeds):
         raise ValueError(f"{len(vehicles)} vehicles for {len(seeds)} seeds")
     draws: list[int | None] = list(vehicles) if vehicles is not None else [None] * len(seeds)
-    tasks = [(scenario, s, overrides, duration, None, v) for s, v in zip(seeds, draws, strict=True)]
+    tasks = [(scenario, s, overrides, duration, None, v, companion) for s, v in zip(seeds, draws, strict=True)]
     flights: list[Flight] = []
 
     def done(f: Flight) -> None:
@@ -169,10 +173,10 @@ def flight_plan(vehicles: list[int] | None, flights: int, seed0: int) -> tuple[l
     return seeds, [v for v in vehicles for _ in range(flights)]
 
 
-def _companion(scn: Scenario) -> dict[str, Any]:
-    from qfc.loop import companion_config
+def _companion(scn: Scenario, companion: str | None = None) -> dict[str, Any]:
+    from qfc.loop import scenario_companion as flown
 
-    return companion_config(scn.companion, scn.companion_overrides)[0]
+    return flown(scn, companion)[0]
 
 
 def _settings(scn: Scenario, companion: dict[str, Any]) -> tuple[dict[str, Any], str]:
@@ -196,16 +200,16 @@ def is_sequential(settings: dict[str, Any]) -> bool:
     return "threshold" in settings and "window" not in settings
 
 
-def scenario_companion(scenario: str) -> dict[str, Any]:
+def companion_of(scenario: str) -> dict[str, Any]:
     """The companion config a scenario flies (its companion file with the scenario's tables merged in)."""
     return _companion(load_scenario(scenario))
 
 
-def diagnoser_settings(scenario: str) -> tuple[dict[str, Any], str]:
-    """The scenario's diagnoser settings (its type's read_settings) and the name of its bounds file ("" where the
-    diagnoser has none)."""
+def diagnoser_settings(scenario: str, companion: str | None = None) -> tuple[dict[str, Any], str]:
+    """The scenario's diagnoser settings (its type's read_settings; flown with ``companion``, default the
+    scenario's) and the name of its bounds file ("" where the diagnoser has none)."""
     scn = load_scenario(scenario)
-    return _settings(scn, _companion(scn))
+    return _settings(scn, _companion(scn, companion))
 
 
 def calibrate(scenarios: str | list[str], flights: int, seed0: int, margin: float, out: Path | None, jobs: int = 1,

@@ -125,18 +125,20 @@ def detectability(f: Flight, D: np.ndarray) -> list[dict]:
 
 
 def report_fd(scenario: str, seeds: list[int], duration: float | None = None, jobs: int = 1,
-              out: Path | bool | None = True, vehicles: list[int] | None = None) -> int:
+              out: Path | bool | None = True, vehicles: list[int] | None = None, companion: str | None = None) -> int:
     """Fly and score ``scenario``: the seeds ``seeds``, or with ``vehicles`` (drawn vehicles, the plant's
-    [plant] vehicle_draw) len(seeds) seeds per vehicle, every flight its own seed from seeds[0] on."""
+    [plant] vehicle_draw) len(seeds) seeds per vehicle, every flight its own seed from seeds[0] on; with the
+    companion config ``companion`` (default: the scenario's; one with a supervisor acts on the diagnosis)."""
     scn = load_scenario(scenario)
-    settings, bounds_name = diagnoser_settings(scenario)
+    settings, bounds_name = diagnoser_settings(scenario, companion)
     cal = None if is_sequential(settings) else load_calibration(bounds_name, f"{scn.source} [diagnoser]")
     draws = None
     if vehicles:
         seeds, draws = flight_plan(vehicles, len(seeds), seeds[0])
     on = "" if draws is None else f" on drawn vehicles {vehicles_text(vehicles or [])}"
+    flown = f", companion {companion}" if companion else ""
     print(f"qfc report fd: {scn.name} ({scn.description})\n  {len(seeds)} flights{on}, seeds {seeds[0]}..{seeds[-1]}, "
-          f"{duration or scn.duration:g} s, profile {scn.profile}\n{settings_text(settings, cal)}", flush=True)
+          f"{duration or scn.duration:g} s, profile {scn.profile}{flown}\n{settings_text(settings, cal)}", flush=True)
     cal_vehicles = sorted(set(cal.provenance.get("vehicles", []))) if cal is not None else []
     if cal_vehicles or draws is not None:
         shared = sorted(set(cal_vehicles) & set(draws or []))
@@ -145,7 +147,7 @@ def report_fd(scenario: str, seeds: list[int], duration: float | None = None, jo
         print(f"  bounds calibrated on {calibrated} (profile {profile or '?'}); tested on "
               f"{'vehicles ' + vehicles_text(sorted(set(draws))) if draws else 'the scenario vehicle'}; shared: "
               f"{vehicles_text(shared) if shared else 'none'}", flush=True)
-    flights = fly_seeds(scenario, seeds, None, jobs, duration, vehicles=draws)
+    flights = fly_seeds(scenario, seeds, None, jobs, duration, vehicles=draws, companion=companion)
     return report_flights(scn.name, flights, settings, cal, out)
 
 

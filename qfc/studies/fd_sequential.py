@@ -36,7 +36,7 @@ from qfc.diagnosers.sequential import SequentialDiagnoser, read_settings
 from qfc.messages import Measurement
 from qfc.metrics import LOST_TILT_DEG, first_tilt_past, windows
 from qfc.scenario import Scenario, load_scenario
-from qfc.studies.fd_flights import Flight, recorded_ticks, replay_flight, scenario_companion
+from qfc.studies.fd_flights import Flight, companion_of, recorded_ticks, replay_flight
 from qfc.studies.fd_report import identification_table, score_flight
 
 TRUTH_KEYS = ("phi", "theta", "T_cmd1", "T_cmd2", "T_cmd3", "T_cmd4", "z", "on_ground")
@@ -196,7 +196,7 @@ def _recorded_flight(scenario: str) -> tuple[Scenario, dict[str, Any]]:
     settings, for the replays) is left out: the diagnosers are replayed on the recorded inputs."""
     scn = load_scenario(scenario)
     flown = replace(scn, companion_overrides={k: v for k, v in scn.companion_overrides.items() if k != "diagnoser"})
-    overrides = {k: v for k, v in scenario_companion(scenario).items() if k != "diagnoser"}
+    overrides = {k: v for k, v in companion_of(scenario).items() if k != "diagnoser"}
     overrides["diagnoser"] = {"type": "residuals"}
     return flown, overrides
 
@@ -283,7 +283,7 @@ def load(folder: Path) -> list[dict[str, Any]]:
 
 
 def sequential_settings(scenario: str, sets: dict[str, Any] | None = None) -> dict[str, Any]:
-    table = dict(scenario_companion(scenario)["diagnoser"])
+    table = dict(companion_of(scenario)["diagnoser"])
     table.update(sets or {})
     return read_settings(Section(table, scenario, ("diagnoser",)))
 
@@ -307,7 +307,7 @@ def replay_thesis(rec: dict[str, Any]) -> Flight:
     from qfc.diagnosers.fd import read_settings as fd_settings
     from qfc.model import load_vehicle
 
-    table = scenario_companion(THESIS_SCENARIO)["diagnoser"]
+    table = companion_of(THESIS_SCENARIO)["diagnoser"]
     settings = fd_settings(Section(table, THESIS_SCENARIO, ("diagnoser",)))
     cal = load_calibration(table["bounds"], THESIS_SCENARIO)
     dt = rec["dt"]
@@ -337,7 +337,7 @@ def thesis_flights(recs: list[dict[str, Any]], size: int = 25, scenario: str = T
     from qfc.diagnosers.fd import read_settings as fd_settings
     from qfc.model import load_vehicle
 
-    table = scenario_companion(scenario)["diagnoser"]
+    table = companion_of(scenario)["diagnoser"]
     settings = fd_settings(Section(table, scenario, ("diagnoser",)))
     cal = load_calibration(table["bounds"], scenario)
     outs = _replay_all(recs, lambda n, dt: FaultDiagnoser(load_vehicle(), n, dt, settings, cal), size)

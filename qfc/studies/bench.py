@@ -83,6 +83,9 @@ def add_bench_parser(sub) -> None:
     q.add_argument("--cpus", type=int, nargs=2, metavar=("PLANT", "COMPANION"),
                    help="pin the plant and the companion to these CPUs (qfc sitl --cpu, qfc fly --cpu; default: "
                         "any)")
+    q.add_argument("--priority", type=int, choices=range(0, 100), metavar="0-99",
+                   help="SCHED_FIFO priority of both processes (qfc sitl --priority, qfc fly --priority; default: "
+                        "the normal class, as lockstep flies)")
 
 
 def run_bench(args) -> int:
@@ -210,8 +213,12 @@ def run_lockstep_bench(args) -> int:
     if args.cpus:
         plant_args += ["--cpu", str(args.cpus[0])]
         fly += ["--cpu", str(args.cpus[1])]
+    if args.priority is not None:
+        plant_args += ["--priority", str(args.priority)]
+        fly += ["--priority", str(args.priority)]
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    pinned = f"; plant on CPU {args.cpus[0]}, companion on CPU {args.cpus[1]}" if args.cpus else ""
+    pinned = (f"; plant on CPU {args.cpus[0]}, companion on CPU {args.cpus[1]}" if args.cpus else "") + \
+        (f"; SCHED_FIFO {args.priority}" if args.priority else "")
     print(f"[bench] lockstep: {scn.name}, {args.duration:g} s of sim time; load {load:.2f} on {os.cpu_count()} "
           f"cores{pinned}", flush=True)
     plant, companion, wall = fly_pair(plant_args, fly, out / "truth.csv", echo=False,

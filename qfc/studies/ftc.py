@@ -120,20 +120,21 @@ def score(rec: FlightRecord, case: str, rotor: int, t_f: float = FAILURE_TIME) -
 
 
 def format_outcomes(outcomes: list[Outcome]) -> str:
+    width = max([38] + [len(o.record.label) + 1 for o in outcomes])
     lines = ["Rotor failure at 50 s: outcome, failure -> FTC engaged, position RMS after the failure (to the end or "
              "the landing), |psi'| peak / steady (rad/s), thrust commands min..max after the failure (N), smallest "
              "(69) margin (rad/s^2) and (71) margin (rad/s), touchdown vertical speed (m/s) and tilt (deg)",
-             f"{'flight':<38}{'seed':>5} {'outcome':<8}{'engaged':>8}{'RMS':>8}{'psi_pk':>8}{'psi_ss':>8}"
-             f"  {'T min..max per rotor':<38}{'(69)':>8}{'(71)':>7}{'vz_td':>7}{'tilt':>6}"]
+             f"{'flight':<{width}}{'seed':>5} {'outcome':<9}{'engaged':>8}{'RMS':>8}{'psi_pk':>8}{'psi_ss':>8}"
+             f"  {'T min..max per rotor':<38}{'(69)':>9}{'(71)':>8}{'vz_td':>8}{'tilt':>7}"]
     for o in outcomes:
         eng = "-" if o.engaged is None else f"{o.engaged:.3f}"
         thr = " ".join(f"{lo:.1f}..{hi:.1f}" for lo, hi in zip(o.thrust_min, o.thrust_max, strict=True))
         vz = "-" if o.touchdown_speed is None else f"{o.touchdown_speed:.2f}"
         tl = "-" if o.touchdown_tilt is None else f"{o.touchdown_tilt:.1f}"
         out = o.outcome + (f"@{o.lost_at:.1f}" if o.lost_at is not None else "")
-        lines.append(f"{o.record.label:<38}{o.record.spec.seed:>5} {out:<8}{eng:>8}{o.rms_after:>8.3f}"
-                     f"{o.yaw_rate_peak:>8.2f}{o.yaw_rate_steady:>8.2f}  {thr:<38}{o.margin69:>8.2f}{o.margin71:>7.1f}"
-                     f"{vz:>7}{tl:>6}")
+        lines.append(f"{o.record.label:<{width}}{o.record.spec.seed:>5} {out:<9}{eng:>8}{o.rms_after:>8.3f}"
+                     f"{o.yaw_rate_peak:>8.2f}{o.yaw_rate_steady:>8.2f}  {thr:<38}{o.margin69:>9.2f}"
+                     f"{o.margin71:>8.1f}{vz:>8}{tl:>7}")
     return "\n".join(lines)
 
 

@@ -117,6 +117,7 @@ def test_identification_table_counts_a_lost_vehicle_up_to_its_loss_only():
     assert row["rotor"] == 2 and row["window"] == "[2,end)"
     assert abs(row["per_seed"][0] - 0.01) < 2e-3 and abs(row["per_seed"][1] - 0.02) < 2e-3
     assert 0.01 < row["mean"] < 0.02  # both seeds up to 6 s, the first alone after it
+    assert abs(row["err_percent"] - 100 * (0.01 + 0.02) / 2 / 0.2) < 1e-9  # 5 % and 10 %, each up to its loss
 
 
 def test_the_summary_groups_one_fault_seen_at_different_ticks(capsys):

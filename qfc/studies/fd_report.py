@@ -245,13 +245,14 @@ def report_flights(name: str, flights: list[Flight], settings: dict, cal: Calibr
     table = identification_table(flights)
     if table:
         print("\nIdentification: RMS index (48) of gamma_i - gamma_hat_i, DeltaT = 1 s, averaged over seeds "
-              "(20); over each fault window")
-        print(f"{'LOE':<8}{'window':>16}{'gamma':>7}{'Mean-eRMS':>11}{'Mean-e%':>9}{'min-eRMS':>10}"
+              "(20); over each fault window (Table 7); err%: the mean of |gamma_hat_i - gamma_i| / gamma_i over "
+              "the window's ticks, averaged over seeds")
+        print(f"{'LOE':<8}{'window':>16}{'gamma':>7}{'Mean-eRMS':>11}{'Mean-e%':>9}{'err%':>7}{'min-eRMS':>10}"
               f"{'seed means':>30}")
         for row in table:
             seeds_txt = " ".join(f"{x:.3f}" for x in row["per_seed"])
             print(f"{'gamma' + str(row['rotor']):<8}{row['window']:>16}{row['gamma']:>7.2f}{row['mean']:>11.4f}"
-                  f"{row['percent']:>8.1f}%{row['min']:>10.4f}  {seeds_txt}")
+                  f"{row['percent']:>8.1f}%{row['err_percent']:>6.1f}%{row['min']:>10.4f}  {seeds_txt}")
 
     # Summary against the acceptance of the thesis experiment.
     print("\nSummary")
@@ -298,9 +299,15 @@ def identification_table(flights: list[Flight]) -> list[dict]:
                 continue
             mean_curve = np.nanmean(e_rms[:, m][:, flying], axis=0)
             gamma = float(np.median(ref.gamma[:n, i][m]))
+            relative = []  # each flight's mean |gamma_hat - gamma| / gamma over its own ticks of the window
+            for f, stop in zip(flights, ends, strict=True):
+                k = (f.t >= start) & (f.t < min(end if end is not None else np.inf, stop)) & (f.gamma[:, i] > 0)
+                if k.any():
+                    relative.append(float(np.mean(np.abs(f.loe_estimate[k, i] - f.gamma[k, i]) / f.gamma[k, i])))
             rows.append({"rotor": i + 1, "window": f"[{start:.0f},{'end' if end is None else f'{end:.0f}'})",
                          "gamma": gamma, "mean": float(mean_curve.mean()), "min": float(mean_curve.min()),
                          "percent": 100.0 * float(mean_curve.mean()) / gamma,
+                         "err_percent": 100.0 * float(np.mean(relative)) if relative else float("nan"),
                          "per_seed": [float(np.nanmean(e[m])) if not np.all(np.isnan(e[m])) else float("nan")
                                       for e in e_rms]})
     return rows

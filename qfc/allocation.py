@@ -108,12 +108,13 @@ class InverseMixer:
                       reach: tuple[np.ndarray, np.ndarray]) -> RotorThrusts:
         """Where the allocation asks a rotor for a delivered thrust its lag cannot reach within the horizon,
         allocate again inside what each rotor can reach, e_i [lo_i, hi_i], by the collective rule (roll and
-        pitch first), and command the rotors held at a reach limit to that side's end (0 or T_max): they move
-        as fast as they can, and the others are set against what those will deliver, not against what the
-        instant model promised. The case it is for: a rotor that lost half its effectiveness, commanded
-        T_max at the first reaction, delivers its new maximum only after ~ 1 / omega_r; its partner on the
-        axis is kept as high as the instant model allows, and the pitch or roll the loss started keeps
-        building meanwhile."""
+        pitch first); a rotor held at its lower reach is commanded 0 (it falls as fast as it can), one held at
+        its upper reach keeps at least the command the instant allocation gave it (T_max pushed in its place,
+        held over the longer steps of a loop that flies only some poses, tipped the vehicle); the others are
+        set against what those will deliver, not against what the instant model promised. The case it is for: a rotor
+        that lost half its effectiveness, commanded T_max at the first reaction, delivers its new maximum only
+        after ~ 1 / omega_r; its partner on the axis was kept as high as the instant model allowed, and the
+        pitch or roll the loss started kept building meanwhile."""
         lo, hi = reach
         delivered = out.thrust * e
         lower, upper = e * lo, e * np.minimum(hi, self.T_max)
@@ -123,9 +124,9 @@ class InverseMixer:
         moments = delivered[rows] - u_z[rows, None] * self._collective4[None, :]
         fitted = fit_collective(moments, self._collective4, upper[rows], u_z[rows], lower[rows])
         command = fitted / e[rows]
-        command = np.where(fitted >= upper[rows] - 1e-9, np.where(hi[rows] < self.T_max, self.T_max, command),
-                           command)
-        command = np.where(fitted <= lower[rows] + 1e-9, np.where(lo[rows] > 0.0, 0.0, command), command)
+        at_hi = (fitted >= upper[rows] - 1e-9) & (hi[rows] < self.T_max)
+        at_lo = (fitted <= lower[rows] + 1e-9) & (lo[rows] > 0.0)
+        command = np.where(at_hi, np.maximum(out.thrust[rows], command), np.where(at_lo, 0.0, command))
         thrust = out.thrust.copy()
         thrust[rows] = command
         saturated = out.saturated.copy()

@@ -141,7 +141,8 @@ def companion_config(
 def scenario_companion(scn: Scenario, name: str | Path | None = None,
                        overrides: dict[str, Any] | None = None) -> tuple[dict[str, Any], str]:
     """The companion config ``name`` (default: the scenario's own) with the scenario's companion tables and then
-    ``overrides`` merged in, and its file's path. A scenario's table for a module (a table with a ``type``) is
+    ``overrides`` merged in, and its file's path. The scenario's [trajectory] is its flight and always applies. Its
+    table for one of the companion's own modules (a table with a ``type``: observer, laws, diagnoser, ...) is
     written for one module, the type it names or else its own companion's: where the companion flown has another
     type there (``bounds`` of the thesis's diagnoser given to a sequential one), the table is left out, with a note
     on stderr once per process."""
@@ -150,6 +151,8 @@ def scenario_companion(scn: Scenario, name: str | Path | None = None,
     if name is not None and resolve(name, "companion") != resolve(scn.companion, "companion"):
         own = companion_data(scn.companion)[1]
         for table, value in scn.companion_overrides.items():
+            if table == "trajectory":
+                continue
             mine, theirs = own.get(table), data.get(table)
             if not (isinstance(value, dict) and isinstance(theirs, dict) and "type" in theirs):
                 continue
@@ -380,7 +383,10 @@ class FlightStack:
             rotors = self.allocation.step(wrench)
         else:
             horizon = getattr(self.allocation, "lag_horizon", 0.0)
-            reach = self.rotor_model.reachable(horizon, self.p.T_max) if horizon > 0 else None
+            # The reach is what the rotor model moves in one nominal step: not after a gap (the loop flies only
+            # some poses, or the link dropped some), where the commands are held longer than it assumes.
+            regular = dt <= 1.5 * self.dt_nominal
+            reach = self.rotor_model.reachable(horizon, self.p.T_max) if horizon > 0 and regular else None
             rotors = sup.allocate(self.allocation, wrench, meas.t, reach)
         self.stages.mark("allocation")
         return wrench, rotors

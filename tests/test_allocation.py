@@ -107,8 +107,8 @@ def test_reach_that_holds_changes_nothing(params):
 
 def test_a_lagging_weak_rotor_is_pushed_and_its_partner_set_against_what_it_delivers(params):
     """Rotor 2 at half effectiveness, its lag state 4.4 N: the instant allocation commands it 10 N and sets
-    rotor 1 against the 5 N that promises; within reach (hi 6 N now, 3 N delivered) rotor 2 is still
-    commanded T_max, rotor 1 is set 2 N lower, and the pitch moment the rotors can deliver is the demanded one."""
+    rotor 1 against the 5 N that promises; within reach (hi 6 N now, 3 N delivered) rotor 2 keeps its 10 N,
+    rotor 1 is set 2 N lower, and the pitch moment the rotors can deliver is the demanded one."""
     e = np.array([[1.0, 0.5, 1.0, 1.0]])
     demanded = np.array([[4.0, 5.0, 4.5, 4.5]])  # delivered thrusts the wrench asks for
     w = as_wrench(wrench_of(demanded, params))
@@ -118,7 +118,7 @@ def test_a_lagging_weak_rotor_is_pushed_and_its_partner_set_against_what_it_deli
     lo, hi = np.array([[1.5, 3.0, 2.0, 2.0]]), np.array([[6.0, 6.0, 6.0, 6.0]])
     out = mixer.step(w, e, np.zeros(1, dtype=int), (lo, hi))
     assert plain.thrust[0, 1] == pytest.approx(10.0)
-    assert out.thrust[0, 1] == pytest.approx(params.T_max)  # pushed as fast as it goes
+    assert out.thrust[0, 1] == pytest.approx(plain.thrust[0, 1])  # the instant allocation's T_max: as fast as it goes
     delivered = out.thrust * e
     delivered[0, 1] = e[0, 1] * hi[0, 1]  # what rotor 2 reaches, not what it is sent
     assert np.all(delivered[0, [0, 2, 3]] >= e[0, [0, 2, 3]] * lo[0, [0, 2, 3]] - 1e-9)
@@ -130,13 +130,20 @@ def test_a_lagging_weak_rotor_is_pushed_and_its_partner_set_against_what_it_deli
     assert out.saturated[0]
 
 
-def test_a_rotor_held_at_its_lower_reach_is_commanded_off(params):
-    """A rotor asked for less than its lag lets it reach is commanded 0 (it falls as fast as it can)."""
+def test_a_rotor_held_at_its_lower_reach_is_commanded_off_and_the_others_follow_what_it_delivers(params):
+    """Rotor 1 asked for 1 N while its lag keeps it at 2.5 N or more: it is commanded 0 (it falls as fast as it
+    can), and rotor 2 is raised against the 2.5 N so that pitch is kept."""
     e = np.array([[1.0, 0.5, 1.0, 1.0]])
-    demanded = np.array([[1.0, 5.0, 4.5, 4.5]])
+    demanded = np.array([[1.0, 3.0, 4.5, 4.5]])
     w = as_wrench(wrench_of(demanded, params))
     w.torque[:, 2] = 0.0
-    lo, hi = np.array([[2.5, 8.0, 3.0, 3.0]]), np.array([[7.0, params.T_max, 7.0, 7.0]])
-    out = InverseMixer(params, saturation="collective", lag_horizon=0.02).step(w, e, np.zeros(1, dtype=int), (lo, hi))
-    assert out.thrust[0, 0] == 0.0
-    assert np.all(out.thrust[0, 2:] > 0.0)
+    lo, hi = np.array([[2.5, 4.0, 3.0, 3.0]]), np.array([[7.0, params.T_max, 7.0, 7.0]])
+    mixer = InverseMixer(params, saturation="collective", lag_horizon=0.02)
+    plain = mixer.step(w, e, np.zeros(1, dtype=int))
+    out = mixer.step(w, e, np.zeros(1, dtype=int), (lo, hi))
+    assert out.thrust[0, 0] == 0.0 < plain.thrust[0, 0]
+    delivered = out.thrust * e
+    delivered[0, 0] = lo[0, 0]
+    got, want = wrench_of(delivered, params)[0], wrench_of(demanded, params)[0]
+    assert got[2] == pytest.approx(want[2], abs=1e-9)
+    assert out.thrust[0, 1] > plain.thrust[0, 1]

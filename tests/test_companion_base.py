@@ -72,3 +72,15 @@ def test_report_fd_reads_the_settings_of_the_companion_it_flies():
     assert not is_sequential(diagnoser_settings("fd_nominal")[0])
     settings, bounds = diagnoser_settings("fd_nominal", "sequential")
     assert is_sequential(settings) and bounds == ""
+
+
+def test_a_scenarios_trajectory_applies_to_any_companion():
+    """hover's [trajectory] (type = "hover") is the flight, not a module of its companion: flown with another
+    companion (helix47 trajectory) it still applies."""
+    from qfc.loop import scenario_companion
+    from qfc.scenario import load_scenario
+
+    scn = load_scenario("hover")
+    for name in (None, "sequential", "baseline"):
+        cfg, _ = scenario_companion(scn, name)
+        assert cfg["trajectory"]["type"] == scn.companion_overrides["trajectory"]["type"], name

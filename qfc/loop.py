@@ -172,19 +172,15 @@ def build_stack(scenario: str | None, config: str | None, trajectory: str | None
     """The companion a flight flies (one vehicle): the config named (else the scenario's, else default) with the
     scenario's companion overrides and ``trajectory`` as its trajectory type, on the vehicle file its [vehicle]
     names; and the scenario's duration (None without a scenario)."""
-    overrides: dict = {}
-    name = config or "default"
+    overrides = {"trajectory": {"type": trajectory}} if trajectory else {}
     duration = None
-    if trajectory:
-        overrides = {"trajectory": {"type": trajectory}}
     if scenario:
         scn = load_scenario(scenario)
         duration = scn.duration
         cfg, source = scenario_companion(scn, config, overrides)
+        source = f"{source} + {scn.source}"  # a bad key may come from either file: name both, as plant_config does
     else:
-        cfg, source = companion_config(name, overrides)
-    if scenario:  # a bad key may come from either file: name both, as plant_config does
-        source = f"{source} + {scn.source}"
+        cfg, source = companion_config(config or "default", overrides)
     vehicle = load_vehicle(cfg.get("vehicle", {}).get("name", "qball2"))
     return FlightStack(cfg, source, vehicle), duration
 
@@ -218,6 +214,7 @@ class FlightStack:
         self.attitude = registry.build("attitude_controller", root.sub("attitude_controller"), params,
                                        n_vehicles, dt)
         self.allocation = registry.build("allocation", root.sub("allocation"), params, n_vehicles, dt)
+        self._lag_horizon = float(getattr(self.allocation, "lag_horizon", 0.0))
         # Optional modules: present only when the config has their table.
         def optional(kind: str):
             return registry.build(kind, root.sub(kind), params, n_vehicles, dt) if kind in config else None
@@ -382,14 +379,17 @@ class FlightStack:
         if sup is None:
             rotors = self.allocation.step(wrench)
         else:
-            horizon = getattr(self.allocation, "lag_horizon", 0.0)
             # The reach is what the rotor model moves in one nominal step: not after a gap (the loop flies only
-            # some poses, or the link dropped some), where the commands are held longer than it assumes.
-            regular = dt <= 1.5 * self.dt_nominal
-            reach = self.rotor_model.reachable(horizon, self.p.T_max) if horizon > 0 and regular else None
+            # some poses, or the link dropped some), where the commands are held longer than it assumes. Computed
+            # only where the supervisor uses it (while it accommodates), not on every tick.
+            reach = self._reach if self._lag_horizon > 0 and dt <= 1.5 * self.dt_nominal else None
             rotors = sup.allocate(self.allocation, wrench, meas.t, reach)
         self.stages.mark("allocation")
         return wrench, rotors
+
+    def _reach(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """What the rotors can reach within the allocation's lag_horizon (qfc.actuators.RotorModel.reachable)."""
+        return self.rotor_model.reachable(self._lag_horizon, self.p.T_max)
 
     def freeze_fault_picture(self, until: float, limit: float | None = None) -> None:
         """Until sim time ``until`` the supervisor acts on the diagnosis and fast estimate it had last, not on

@@ -97,12 +97,9 @@ def fly_batch(scenario: str | Scenario, seeds: Sequence[int], duration: float | 
     if parts > 1:
         if on_tick is not None:
             raise ValueError("fly_batch: on_tick sees the whole batch's records; fly it with threads=1")
-        bounds = np.linspace(0, len(seeds), parts + 1).round().astype(int)
-        groups = [seeds[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
-        built = [build(scenario, group, duration, companion, companion_overrides, plant_overrides)
-                 for group in groups]
-        if link_effects(built[0][0].cfg):
-            raise ValueError("fly_batch: a link with effects flies one stack per vehicle; fly it with threads=1")
+        groups, built = _build_parts(scenario, seeds, parts, duration, companion, companion_overrides,
+                                     plant_overrides, "fly_batch: a link with effects flies one stack per vehicle; "
+                                     "fly it with threads=1")
 
         def fly_part(i: int) -> BatchFlight:
             return _fly_steps(*built[i], groups[i], keep_truth, None)
@@ -111,8 +108,7 @@ def fly_batch(scenario: str | Scenario, seeds: Sequence[int], duration: float | 
         with ThreadPoolExecutor(parts, thread_name_prefix="fly_batch") as pool:
             flights = list(pool.map(fly_part, range(parts)))
         wall, cpu = time.perf_counter() - start, time.process_time() - cpu
-        truth = None if not keep_truth else \
-            {name: np.concatenate([f.truth[name] for f in flights], axis=1) for name in COLUMNS}
+        truth = _joined([f.truth for f in flights]) if keep_truth else None
         first = flights[0]
         return BatchFlight(seeds, first.steps, wall, first.stack, first.plant, truth, [first.stack], cpu, flights)
     plant, stack = build(scenario, seeds, duration, companion, companion_overrides, plant_overrides)
@@ -136,11 +132,8 @@ def fly_batch_processes(scenario: str | Scenario, seeds: Sequence[int], processe
 
     seeds = [int(s) for s in seeds]
     parts = max(1, min(int(processes), len(seeds)))
-    bounds = np.linspace(0, len(seeds), parts + 1).round().astype(int)
-    groups = [seeds[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
-    built = [build(scenario, group, duration, companion, companion_overrides, plant_overrides) for group in groups]
-    if link_effects(built[0][0].cfg):
-        raise ValueError("fly_batch_processes: a link with effects flies one stack per vehicle; use fly_batch")
+    groups, built = _build_parts(scenario, seeds, parts, duration, companion, companion_overrides, plant_overrides,
+                                 "fly_batch_processes: a link with effects flies one stack per vehicle; use fly_batch")
     ctx = mp.get_context("fork")
     barrier = ctx.Barrier(parts)
     pipes, children = [], []
@@ -172,10 +165,27 @@ def fly_batch_processes(scenario: str | Scenario, seeds: Sequence[int], processe
     steps = results[0][0]
     wall = max(r[2] for r in results) - min(r[1] for r in results)
     cpu = sum(r[3] for r in results)
-    truth = None if not keep_truth else \
-        {name: np.concatenate([r[4][name] for r in results], axis=1) for name in COLUMNS}
+    truth = _joined([r[4] for r in results]) if keep_truth else None
     plant, stack = built[0]
     return BatchFlight(seeds, steps, wall, stack, plant, truth, [stack], cpu)
+
+
+def _build_parts(scenario: str | Scenario, seeds: list[int], parts: int, duration: float | None,
+                 companion: str | None, companion_overrides: dict[str, Any] | None,
+                 plant_overrides: dict[str, Any] | None, lossy_refusal: str) -> tuple[list[list[int]], list[Any]]:
+    """``seeds`` in ``parts`` groups of consecutive seeds and each group's (plant, stack); a link with effects is
+    refused with ``lossy_refusal`` (its vehicles fly one stack each, not in parts)."""
+    bounds = np.linspace(0, len(seeds), parts + 1).round().astype(int)
+    groups = [seeds[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    built = [build(scenario, group, duration, companion, companion_overrides, plant_overrides) for group in groups]
+    if link_effects(built[0][0].cfg):
+        raise ValueError(lossy_refusal)
+    return groups, built
+
+
+def _joined(truths: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """The parts' truth logs (steps, N_part) side by side: the batch's (steps, N)."""
+    return {name: np.concatenate([truth[name] for truth in truths], axis=1) for name in COLUMNS}
 
 
 def _fly_part_process(built: tuple[Plant, FlightStack], seeds: list[int], keep_truth: bool, barrier: Any,

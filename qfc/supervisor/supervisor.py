@@ -40,6 +40,7 @@ Every transition has a reason (rotor, source, numbers) in ``reasons`` and in ``e
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -444,15 +445,15 @@ class Supervisor:
         return algorithm3(torque, self.failed) if self.failed.any() else torque
 
     def allocate(self, allocation, wrench: Wrench, t: float,
-                 reach: tuple[np.ndarray, np.ndarray] | None = None) -> RotorThrusts:
+                 reach: Callable[[], tuple[np.ndarray, np.ndarray] | None] | None = None) -> RotorThrusts:
         """The allocation for this tick's decision, slew-limited at hand-overs and spun down after touchdown;
-        ``reach``: what the rotors' lag lets them reach (qfc.allocation.InverseMixer.step), used while a loss
-        is accommodated."""
+        ``reach()``: what the rotors' lag lets them reach (qfc.allocation.InverseMixer.step), asked for only
+        while a loss is accommodated."""
         if not self._idle and self.switched.any():  # an idle tick switches nothing
             self._handover_start[self.switched] = t
             self._last_handover = t
         if not self._idle and (self.loe.any() or self.failed.any()):
-            out = allocation.step(wrench, 1.0 - self.loe, self.failed, reach)
+            out = allocation.step(wrench, 1.0 - self.loe, self.failed, None if reach is None else reach())
         else:  # nothing accommodated or given up: the plain allocation (the same numbers, fewer steps)
             out = allocation.step(wrench)
         if t - self._last_handover >= self.s.handover_time and not self._any_touchdown:
